@@ -1,54 +1,131 @@
-"""Choose the export-time residual bounds of a hybrid-sgbm checkpoint on the SYNTHETIC validation sets only.
+"""Choose a hybrid-sgbm checkpoint's export settings on the SYNTHETIC validation sets only.
 
-    python benchmarks/export_sweep.py RUN_DIR/last.pt
+    python benchmarks/export_sweep.py RUN_DIR/last.pt [--json OUT.json]
 
-For each (trusted_residual, hole_residual) pair, prints EPE and bad-3 on the fixed synthetic validation set of the
-training config (12 pairs, 192x384, seed 12345) and on a second synthetic set (6 pairs, 256x512, seed 999), beside
-SGBM. Real images are never used here (they are evaluation fixtures only).
+1. Residual bounds: for each (trusted_residual, hole_residual) pair, EPE and bad-3 on the fixed synthetic
+   validation set of the checkpoint's own training config (set A) and on a second synthetic set (set B: 6 pairs,
+   256x512, seed 999), beside stock SGBM (the comparator) and the model's own prior. The pair with the lowest
+   set-A EPE is chosen.
+2. Calibration: with the chosen bounds, the scale of the predictive distribution is fitted on set A
+   (stereo_unc.calibration.fit_scale); coverage at 68 / 95 % before and after, on set A and on set B.
+
+Prints the `stereo-unc weights export` flags to use. Real images are never read (evaluation fixtures only).
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
+import json
 
 import numpy as np
 import torch
 
+from stereo_unc import mogel
+from stereo_unc.calibration import LEVELS, coverage_from_pit, fit_scale
+from stereo_unc.inference.sgbm import sgbm
 from stereo_unc.models import api
 from stereo_unc.models.registry import create_model
 from stereo_unc.training.checkpoint import load_safely
 from stereo_unc.training.config import load_config
-from stereo_unc.training.data import validation_batches
+from stereo_unc.training.data import sgbm_range, validation_batches
 
-BOUNDS = [(0.5, 0.5), (1.5, 0.0), (0.5, 2.0), (1.0, 4.0), (1.5, 8.0), (0.25, 0.25)]
+BOUNDS = [(0.5, 0.5), (0.5, 2.0), (0.5, 0.0), (1.0, 4.0), (1.5, 0.0), (0.25, 0.25), (0.25, 0.0), (0.0, 0.0)]
+PIXEL_STEP = 17  # every 17th finite validation pixel for the calibration fit (about 50 k targets)
+
+
+def _stock_sgbm(b: dict[str, torch.Tensor], nd: int) -> np.ndarray:
+    lu = (b["left"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    ru = (b["right"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    return sgbm(lu, ru, nd).disparity
+
+
+def _run(m: torch.nn.Module, vset: list[dict[str, torch.Tensor]]) -> list[dict[str, torch.Tensor]]:
+    outs = []
+    with torch.no_grad():
+        for b in vset:
+            outs.append(api.forward(m, b["left"], b["right"], prior_disp=b["prior_disp"],
+                                    prior_valid=b["prior_valid"], max_disp=160))
+    return outs
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("checkpoint")
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
     torch.set_num_threads(1)
-    ck = load_safely(sys.argv[1])
-    sets = [validation_batches(load_config("hybrid-sgbm", ["data.val_size=12"]), True),
-            validation_batches(load_config("hybrid-sgbm", ["data.val_size=6", "data.val_seed=999", "data.height=256",
-                                                           "data.width=512", "data.max_disp=160"]), True)]
+    ck = load_safely(args.checkpoint)
+    tc = json.loads(ck["train_config"])
+    overrides = [f"model.config.{k}={json.dumps(v)}" for k, v in ck["model_config"].items()
+                 if isinstance(v, bool)]
+    base = [f"data.height={tc['data']['height']}", f"data.width={tc['data']['width']}",
+            f"data.max_disp={tc['data']['max_disp']}"] + overrides
+    sets = {"A": validation_batches(load_config("hybrid-sgbm", base + [f"data.val_size={tc['data']['val_size']}",
+                                                                   f"data.val_seed={tc['data']['val_seed']}"]), True),
+            "B": validation_batches(load_config("hybrid-sgbm", overrides + [
+                "data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
+                "data.max_disp=160"]), True)}
+    stock = {}
+    for key, vset in sets.items():
+        e_s, e_p = [], []
+        for b in vset:
+            g = b["disp"][0].numpy()
+            ok = np.isfinite(g)
+            nd = sgbm_range(float(g[ok].max()), 1.2)
+            e_s.append(np.abs(_stock_sgbm(b, nd) - g)[ok])
+            e_p.append(np.abs(b["prior_disp"][0, 0].numpy() - g)[ok])
+        s, p = np.concatenate(e_s), np.concatenate(e_p)
+        stock[key] = {"sgbm_epe": float(s.mean()), "sgbm_bad3": float((s > 3).mean() * 100),
+                      "prior_epe": float(p.mean()), "prior_bad3": float((p > 3).mean() * 100)}
+        print(f"set {key}: stock SGBM EPE {s.mean():.3f} bad3 {(s > 3).mean() * 100:.2f} | model prior EPE "
+              f"{p.mean():.3f} bad3 {(p > 3).mean() * 100:.2f}", flush=True)
+    rows = []
     for trusted, hole in BOUNDS:
-        cfg = dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole)
-        m = create_model(ck["model_name"], cfg)
+        m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
         m.load_state_dict(ck["state_dict"])
         m.eval()
-        cols = []
-        for vset in sets:
-            e, e0 = [], []
-            with torch.no_grad():
-                for b in vset:
-                    o = api.forward(m, b["left"], b["right"], prior_disp=b["prior_disp"],
-                                    prior_valid=b["prior_valid"], max_disp=160)
-                    g = b["disp"][0].numpy()
-                    ok = np.isfinite(g)
-                    e.append(np.abs(o["disp"][0].numpy() - g)[ok])
-                    e0.append(np.abs(b["prior_disp"][0, 0].numpy() - g)[ok])
-            a, s = np.concatenate(e), np.concatenate(e0)
-            cols.append(f"EPE {a.mean():.3f} (sgbm {s.mean():.3f}) bad3 {(a > 3).mean() * 100:.2f} "
-                        f"(sgbm {(s > 3).mean() * 100:.2f})")
-        print(f"trusted {trusted} hole {hole or 'free'}: " + " | ".join(cols), flush=True)
+        row = {"trusted_residual": trusted, "hole_residual": hole}
+        for key, vset in sets.items():
+            e = np.concatenate([np.abs(o["disp"][0].numpy() - b["disp"][0].numpy())[np.isfinite(b["disp"][0].numpy())]
+                                for o, b in zip(_run(m, vset), vset, strict=True)])
+            row[f"{key}_epe"], row[f"{key}_bad3"] = float(e.mean()), float((e > 3).mean() * 100)
+        rows.append(row)
+        print(f"trusted {trusted or 'free'} hole {hole or 'free'}: A EPE {row['A_epe']:.3f} bad3 {row['A_bad3']:.2f}"
+              f" | B EPE {row['B_epe']:.3f} bad3 {row['B_bad3']:.2f}", flush=True)
+    best = min(rows, key=lambda r: r["A_epe"])
+    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=best["trusted_residual"],
+                                            hole_residual=best["hole_residual"]))
+    m.load_state_dict(ck["state_dict"])
+    m.eval()
+    K = api.mog_k(m)
+    pit_sets = {}
+    for key, vset in sets.items():
+        ps, ys = [], []
+        for o, b in zip(_run(m, vset), vset, strict=True):
+            g = b["disp"][0].reshape(-1)
+            idx = torch.nonzero(torch.isfinite(g)).reshape(-1)[::PIXEL_STEP]
+            ps.append(o["mog_raw"][0].reshape(-1, o["mog_raw"].shape[-1])[idx])
+            ys.append(g[idx])
+        pit_sets[key] = (mogel.activate(torch.cat(ps), K), torch.cat(ys))
+    cal = fit_scale(*pit_sets["A"])
+    cov_b = {}
+    for s in (1.0, cal.scale):
+        p, y = pit_sets["B"]
+        u = mogel.mixture_cdf(mogel.rescale(p, s), y).double().numpy()
+        cov_b[s] = {q: coverage_from_pit(u, q) for q in LEVELS}
+    print(f"chosen on set A: trusted_residual {best['trusted_residual']} hole_residual {best['hole_residual']}")
+    print(f"calibration scale {cal.scale:.4f} fitted on set A ({cal.n} pixels): coverage 68/95 "
+          f"{cal.before[0.68]:.3f}/{cal.before[0.95]:.3f} -> {cal.after[0.68]:.3f}/{cal.after[0.95]:.3f}; "
+          f"set B {cov_b[1.0][0.68]:.3f}/{cov_b[1.0][0.95]:.3f} -> {cov_b[cal.scale][0.68]:.3f}/"
+          f"{cov_b[cal.scale][0.95]:.3f}")
+    print(f"export flags: --set trusted_residual={best['trusted_residual']} --set hole_residual="
+          f"{best['hole_residual']} --set calibration_scale={cal.scale:.4f}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"checkpoint_step": ck.get("step"), "baselines": stock, "bounds": rows, "chosen": best,
+                       "calibration": cal.to_dict(),
+                       "calibration_set_B": {f"{s:g}": {f"{q:g}": v for q, v in c.items()} for s, c in cov_b.items()}},
+                      f, indent=1)
 
 
 if __name__ == "__main__":

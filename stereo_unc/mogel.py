@@ -153,6 +153,22 @@ def activate(raw: Tensor, K: int) -> MoGParams:  # noqa: N803
     return from_parts(gamma, logits, nu_raw, alpha_raw, beta_raw)
 
 
+def rescale(params: MoGParams, s: float) -> MoGParams:
+    """The predictive distribution scaled about ``gamma`` by ``s`` (post-hoc calibration).
+
+    Every component's Student-t scale ``sqrt(beta (1 + nu) / (nu alpha))`` is proportional to ``sqrt(beta)``,
+    so ``beta -> s^2 beta`` maps ``y - gamma`` to ``s (y - gamma)`` in distribution: the aleatoric and epistemic
+    variances (Eq. ``uncertainty``) scale by ``s^2``, the central intervals by ``s``; ``gamma``, ``p``, ``nu``
+    and ``alpha`` are unchanged. ``s = 1`` returns ``params`` itself.
+    """
+    if not (s > 0 and math.isfinite(s)):
+        raise OptionError(f"calibration scale must be a positive finite number, got {s}")
+    if s == 1.0:
+        return params
+    return MoGParams(logits=params.logits, p=params.p, gamma=params.gamma, nu=params.nu, alpha=params.alpha,
+                     beta=params.beta * (s * s))
+
+
 def _lgamma_ratio(alpha: Tensor) -> Tensor:
     """``lgamma(alpha) - lgamma(alpha + 1/2)``, in float64 for float32/16 inputs (cancellation)."""
     if alpha.dtype in (torch.float32, torch.float16, torch.bfloat16):

@@ -297,12 +297,23 @@ def load_weights(spec: str) -> LoadedWeights:
 
 
 def load_state_into(model: nn.Module, spec: str) -> None:
-    """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree."""
+    """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree.
+
+    A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
+    ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
+    model computes exactly what the source did until training moves the new weights."""
     src = load_weights(spec).model
     if src is None:
         raise WeightsError(f"{spec}: classical weights have no parameters to initialise from")
     own = model.state_dict()
     taken = {k: v for k, v in src.state_dict().items() if k in own and own[k].shape == v.shape}
+    for k, v in src.state_dict().items():
+        o = own.get(k)
+        if (o is not None and k not in taken and o.ndim == 4 and v.ndim == 4 and o.shape[0] == v.shape[0]
+                and o.shape[2:] == v.shape[2:] and o.shape[1] > v.shape[1]):
+            wide = torch.zeros_like(o)
+            wide[:, : v.shape[1]] = v
+            taken[k] = wide
     if not taken:
         raise WeightsError(f"{spec}: no parameter matches the model being trained")
     own.update(taken)

@@ -52,12 +52,12 @@ def clean_prior(
     predictor: Any, left: np.ndarray, right: np.ndarray, max_disp: int
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The SGBM prior of an SGBM-prior hybrid model on the clean uint8 pair (``None`` for other models)."""
-    from stereo_unc.inference.sgbm import sgbm
+    from stereo_unc.models.hybrid import classical_prior
 
     model = predictor.model
     if predictor.family != "hybrid" or getattr(model.cfg, "prior", None) != "sgbm":
         return None
-    res = sgbm(left, right, max_disp)
+    res = classical_prior(model.cfg, left, right, max_disp)
     dev = predictor.device
     return (
         torch.from_numpy(res.disparity)[None, None].to(dev),

@@ -20,6 +20,7 @@ from stereo_unc import mogel
 from stereo_unc.errors import InvalidInputError, OptionError
 from stereo_unc.inference.sgbm import num_disparities, sgbm
 from stereo_unc.models import api
+from stereo_unc.models.hybrid import classical_prior
 from stereo_unc.weights import LoadedWeights, load_weights
 
 MIN_SIZE = 32  # smallest height / width any model accepts
@@ -101,6 +102,8 @@ class Predictor:
         self.amp = amp
         self.family = "sgbm" if self.model is None else api.model_family(self.model)
         self.K = api.mog_k(self.model) if self.model is not None else None
+        #: post-hoc scale of the predictive distribution fitted at export (1 = none), see mogel.rescale
+        self.calibration_scale = float(getattr(getattr(self.model, "cfg", None), "calibration_scale", 1.0))
 
     @property
     def name(self) -> str:
@@ -112,7 +115,8 @@ class Predictor:
 
     def describe(self) -> dict[str, Any]:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
-                "family": self.family, "K": self.K, "device": str(self.device), **self.loaded.info}
+                "family": self.family, "K": self.K, "device": str(self.device),
+                **({"calibration_scale": self.calibration_scale} if self.K else {}), **self.loaded.info}
 
     def _check(self, left: np.ndarray, right: np.ndarray) -> None:
         for name, a in (("left", left), ("right", right)):
@@ -212,7 +216,7 @@ class Predictor:
             metas.append(meta)
             if self.family == "hybrid" and self.model.cfg.prior == "sgbm":
                 t = time.perf_counter()
-                res = sgbm(left, right, mds[-1])
+                res = classical_prior(self.model.cfg, left, right, mds[-1])
                 priors.append((torch.from_numpy(res.disparity)[None, None],
                                torch.from_numpy(res.valid.astype(np.float32))[None, None]))
                 t_sgbm += time.perf_counter() - t
@@ -254,7 +258,7 @@ class Predictor:
             maps["occlusion"] = out["occ"][i].float().cpu().numpy()
         if self.K and "mog_raw" in out:
             raw = out["mog_raw"][i].float()
-            params = mogel.activate(raw, self.K)
+            params = mogel.rescale(mogel.activate(raw, self.K), self.calibration_scale)
             m = mogel.moments(params)
             maps["aleatoric"] = m.aleatoric.cpu().numpy().astype(np.float32)
             maps["epistemic"] = m.epistemic.cpu().numpy().astype(np.float32)
@@ -285,7 +289,7 @@ class Predictor:
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
         prior = None
         if self.family == "hybrid" and self.model.cfg.prior == "sgbm":
-            res = sgbm(left, right, md)
+            res = classical_prior(self.model.cfg, left, right, md)
             prior = (torch.from_numpy(res.disparity)[None, None].to(self.device),
                      torch.from_numpy(res.valid.astype(np.float32))[None, None].to(self.device))
             timings["sgbm"] = time.perf_counter() - t
@@ -324,7 +328,9 @@ class Predictor:
         if pred.aleatoric is not None:
             pred.meta["summary"] = _summary(band_sums)
             if keep_params and maps.get("_raw") is not None:
-                pred.params = mogel.activate(torch.from_numpy(np.ascontiguousarray(maps["_raw"])).float(), self.K)
+                pred.params = mogel.rescale(
+                    mogel.activate(torch.from_numpy(np.ascontiguousarray(maps["_raw"])).float(), self.K),
+                    self.calibration_scale)
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t

@@ -3,6 +3,10 @@
 Settings (fixed, so that every comparison in this project uses the same baseline): 3-way SGBM, block
 size 3, P1 = 8 * 3 * bs^2, P2 = 32 * 3 * bs^2, uniqueness 10, speckle window 100 / range 2,
 disp12MaxDiff 1, numDisparities = max_disp rounded up to a multiple of 16.
+
+``pad_left=True`` (used by model priors, never by the comparator): OpenCV leaves the leftmost numDisparities
+columns invalid; padding both views on the left with that many black columns lets SGBM match there too
+(disparities larger than x land in the black padding and lose).
 """
 
 from __future__ import annotations
@@ -32,9 +36,15 @@ def num_disparities(max_disp: int) -> int:
     return max(16, int(np.ceil(max_disp / 16.0)) * 16)
 
 
-def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192) -> SGBMResult:
+def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: bool = False) -> SGBMResult:
     """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32)."""
     nd = num_disparities(max_disp)
+    if pad_left:
+        lp = cv2.copyMakeBorder(left, 0, 0, nd, 0, cv2.BORDER_CONSTANT, value=0)
+        rp = cv2.copyMakeBorder(right, 0, 0, nd, 0, cv2.BORDER_CONSTANT, value=0)
+        res = sgbm(lp, rp, max_disp)
+        raw = np.ascontiguousarray(res.raw[:, nd:])
+        return SGBMResult(raw=raw, valid=np.isfinite(raw), disparity=kitti_fill(raw, leftover=0.0))
     bs = BLOCK_SIZE
     matcher = cv2.StereoSGBM_create(
         minDisparity=0,

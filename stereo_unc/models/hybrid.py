@@ -14,6 +14,7 @@ parameters (K responsibilities, nu, alpha, beta) per pixel: the raw layout of ``
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -48,6 +49,14 @@ class HybridConfig:
     # Holes (SGBM invalid, filled) are free. 0 disables the bound.
     trusted_residual: float = 0.0
     hole_residual: float = 0.0  # the same bound where the prior is not valid (0 = unbounded)
+    # SGBM prior run on views padded on the left, so the leftmost numDisparities columns get matches too.
+    sgbm_pad: bool = False
+    # Hole-filling inputs: per pixel, the nearest valid prior value to the left and to the right along the row,
+    # and the distances to them (4 extra input channels, appended last).
+    fill_features: bool = False
+    # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
+    # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
+    calibration_scale: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -132,7 +141,7 @@ class RefineUNet(nn.Module):
         full = max(8, w // 2)
         chans = [w * (2 * i if i else 1) for i in range(cfg.levels)]  # 1/2 .. 1/2^levels: 16, 32, 64, 96
         ncost = 2 * cfg.radius + 1
-        self.full = _conv(3 + 2 + ncost, full)
+        self.full = _conv(3 + 2 + ncost + (4 if cfg.fill_features else 0), full)
         self.to_half = nn.Sequential(_conv(full, chans[0], 2), _Res(chans[0]))
         self.down = nn.ModuleList([nn.Sequential(_conv(chans[i], chans[i + 1], 2), _Res(chans[i + 1]))
                                    for i in range(len(chans) - 1)])
@@ -195,7 +204,7 @@ class HybridStereo(nn.Module):
         n, _, h, w = left.shape
         if self.coarse is None:
             if prior_disp is None:
-                prior_disp, prior_valid = sgbm_prior(left, right, max_disp)
+                prior_disp, prior_valid = sgbm_prior(left, right, max_disp, self.cfg)
             d0 = prior_disp
             valid = prior_valid.to(left.dtype) if prior_valid is not None else torch.ones_like(d0)
         else:
@@ -206,7 +215,10 @@ class HybridStereo(nn.Module):
         bits = census_bits(to_grey(torch.cat([left, right], 0)), r)
         bl, br = bits.chunk(2, 0)
         cost = local_cost(bl, br, d0.detach(), self.offsets)
-        x = torch.cat([(left - self.mean) / self.std, torch.log1p(d0.detach()) / 4.0, valid, cost], 1)
+        parts = [(left - self.mean) / self.std, torch.log1p(d0.detach()) / 4.0, valid, cost]
+        if self.cfg.fill_features:
+            parts.append(row_fill_features(d0.detach(), valid))
+        x = torch.cat(parts, 1)
         mult = 2**self.cfg.levels
         ph, pw = (-h) % mult, (-w) % mult
         if ph or pw:
@@ -225,15 +237,40 @@ class HybridStereo(nn.Module):
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
 
-def sgbm_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """SGBM disparity (filled) and validity for a batch of [N,3,H,W] RGB tensors in [0, 1]."""
+def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """[N,4,H,W] hole-filling inputs from the prior ``d0`` and its validity ([N,1,H,W]): log1p of the nearest
+    valid value on the left and on the right along the row (the other side's value where one side has none;
+    the pixel's own value where it is valid), and log1p of the distances to them (row width where none), all
+    divided by 4. Rows are independent, so full-width row bands (tiling) give the same features."""
+    w = d0.shape[-1]
+    ok = valid > 0.5
+    x = torch.arange(w, device=d0.device).expand_as(d0)
+    li = torch.where(ok, x, torch.full_like(x, -1)).cummax(-1).values
+    ri = torch.where(ok, x, torch.full_like(x, w)).flip(-1).cummin(-1).values.flip(-1)
+    has_l, has_r = li >= 0, ri < w
+    lv = d0.gather(-1, li.clamp(0, w - 1))
+    rv = d0.gather(-1, ri.clamp(0, w - 1))
+    lv, rv = torch.where(has_l, lv, torch.where(has_r, rv, d0)), torch.where(has_r, rv, torch.where(has_l, lv, d0))
+    dl = torch.where(has_l, x - li, torch.full_like(x, w)).to(d0.dtype)
+    dr = torch.where(has_r, ri - x, torch.full_like(x, w)).to(d0.dtype)
+    return torch.cat([lv.clamp(min=0).log1p(), rv.clamp(min=0).log1p(), dl.log1p(), dr.log1p()], 1) / 4.0
+
+
+def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> Any:
+    """The SGBM prior of an SGBM-prior model for one uint8 RGB pair (an ``SGBMResult``)."""
     from stereo_unc.inference.sgbm import sgbm
 
+    return sgbm(left, right, max_disp, pad_left=cfg.sgbm_pad)
+
+
+def sgbm_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int,
+               cfg: HybridConfig | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """SGBM disparity (filled) and validity for a batch of [N,3,H,W] RGB tensors in [0, 1]."""
     ds, vs = [], []
     for lt, rt in zip(left, right, strict=True):
         lu = (lt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
         ru = (rt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
-        res = sgbm(lu, ru, max_disp)
+        res = classical_prior(cfg or HybridConfig(), lu, ru, max_disp)
         ds.append(torch.from_numpy(res.disparity))
         vs.append(torch.from_numpy(res.valid.astype(np.float32)))
     d = torch.stack(ds)[:, None].to(left.device, left.dtype)

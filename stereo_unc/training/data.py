@@ -19,7 +19,13 @@ def sgbm_range(max_gt: float, u: float) -> int:
     return max(32, int(math.ceil(max(max_gt, 1.0) * u / 16.0)) * 16)
 
 
-def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None) -> dict[str, torch.Tensor]:
+def sgbm_pad(cfg: dict[str, Any]) -> bool:
+    """Whether the model of training config ``cfg`` runs its SGBM prior on left-padded views."""
+    return bool(cfg["model"]["config"].get("sgbm_pad", False))
+
+
+def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None,
+               pad: bool = False) -> dict[str, torch.Tensor]:
     """uint8 views -> float [3,H,W] in [0,1]; GT disparity and occlusion; SGBM prior when asked."""
     out = {
         "left": torch.from_numpy(np.ascontiguousarray(sample["left"])).permute(2, 0, 1).float() / 255.0,
@@ -31,7 +37,7 @@ def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None) -> dict
     if sgbm_max_disp:
         from stereo_unc.inference.sgbm import sgbm
 
-        res = sgbm(sample["left"], sample["right"], sgbm_max_disp)
+        res = sgbm(sample["left"], sample["right"], sgbm_max_disp, pad_left=pad)
         out["prior_disp"] = torch.from_numpy(res.disparity)[None]
         out["prior_valid"] = torch.from_numpy(res.valid.astype(np.float32))[None]
     return out
@@ -47,6 +53,7 @@ class SyntheticStream(Dataset):
         self.seed = seed
         self.with_sgbm = with_sgbm
         self.slack = tuple(d["sgbm_slack"])
+        self.pad = sgbm_pad(cfg)
 
     def __len__(self) -> int:  # effectively infinite; the sampler decides what is drawn
         return 2**62
@@ -59,7 +66,7 @@ class SyntheticStream(Dataset):
             u = np.random.default_rng(s ^ 0xABC).uniform(*self.slack)
             finite = sample["disp"][np.isfinite(sample["disp"])]
             nd = sgbm_range(float(finite.max()) if finite.size else 1.0, u)
-        return to_tensors(sample, nd)
+        return to_tensors(sample, nd, self.pad)
 
 
 class RealCrops(Dataset):
@@ -78,6 +85,7 @@ class RealCrops(Dataset):
         self.seed = seed
         self.with_sgbm = with_sgbm
         self.slack = tuple(d["sgbm_slack"])
+        self.pad = sgbm_pad(cfg)
 
     def __len__(self) -> int:
         return 2**62
@@ -98,7 +106,7 @@ class RealCrops(Dataset):
         if self.with_sgbm:
             fin = crop["disp"][np.isfinite(crop["disp"])]
             nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
-        return to_tensors(crop, nd)
+        return to_tensors(crop, nd, self.pad)
 
 
 class StepSampler(Sampler[int]):
@@ -131,5 +139,5 @@ def validation_batches(cfg: dict[str, Any], with_sgbm: bool) -> list[dict[str, t
     for s in make_validation_set(int(d["val_size"]), sc, seed=int(d["val_seed"])):
         fin = s["disp"][np.isfinite(s["disp"])]
         nd = sgbm_range(float(fin.max()) if fin.size else 1.0, 1.2) if with_sgbm else None
-        out.append(collate([to_tensors(s, nd)]))
+        out.append(collate([to_tensors(s, nd, sgbm_pad(cfg))]))
     return out

@@ -1,0 +1,98 @@
+"""Post-hoc calibration of the MoG-EL predictive distribution: one scale ``s`` about ``gamma``.
+
+The predictive distribution of a pixel is the Student-t mixture of the paper's Eq. ``predictive`` (all
+components centred on ``gamma``). Scaling it by ``s`` (``stereo_unc.mogel.rescale``: ``beta -> s^2 beta``) keeps
+the prediction and the ranking of uncertainties and changes only how wide the intervals are. ``s`` is fitted on
+held-out data (for the shipped model: the synthetic validation set, never real pairs) so that the central 68 %
+and 95 % intervals cover as close to 68 % and 95 % of the targets as one scale allows.
+
+Coverage of the central interval at level ``q`` equals the fraction of targets whose probability integral
+transform ``u = F(y)`` satisfies ``|u - 1/2| <= q / 2`` (the mixture is symmetric about ``gamma``), so no
+interval has to be solved for: ``F_s(y) = F(gamma + (y - gamma) / s)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from stereo_unc import mogel
+from stereo_unc.errors import OptionError
+
+#: the levels the fit aims at (issue 6: within 5 points of nominal at 68 % and 95 %)
+LEVELS: tuple[float, ...] = (0.68, 0.95)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """``scale``: the fitted s; ``before`` / ``after``: coverage per level at s = 1 and at s; ``n``: targets."""
+
+    scale: float
+    before: dict[float, float]
+    after: dict[float, float]
+    n: int
+    grid: list[float] = field(default_factory=list, repr=False)
+
+    def to_dict(self) -> dict[str, object]:
+        return {"scale": self.scale, "n": self.n,
+                "coverage_before": {f"{k:g}": v for k, v in self.before.items()},
+                "coverage_after": {f"{k:g}": v for k, v in self.after.items()}}
+
+
+class _PIT:
+    """F_s(y) for many s without recomputing the standardised residuals (float64 numpy)."""
+
+    def __init__(self, params: mogel.MoGParams, y: torch.Tensor) -> None:
+        with torch.no_grad():
+            k = params.K
+            g = params.gamma.reshape(-1).double()
+            self.z = ((y.reshape(-1).double() - g)[:, None] / params.scale().reshape(-1, k).double()).numpy()
+            self.df = params.df().reshape(-1, k).double().numpy()
+            self.p = params.p.reshape(-1, k).double().numpy()
+
+    def __call__(self, s: float) -> np.ndarray:
+        from scipy.special import stdtr
+
+        return (self.p * stdtr(self.df, self.z / s)).sum(-1)
+
+
+def coverage_from_pit(u: np.ndarray, level: float) -> float:
+    """Fraction of targets inside the central interval at ``level``, from their PIT values ``u``."""
+    return float(np.mean(np.abs(np.asarray(u) - 0.5) <= level / 2.0))
+
+
+def fit_scale(params: mogel.MoGParams, y: torch.Tensor, levels: tuple[float, ...] = LEVELS,
+              lo: float = 1e-2, hi: float = 1e2, steps: int = 161) -> Calibration:
+    """Fit the scale on targets ``y`` (same leading shape as ``params``; finite values only are used).
+
+    A log-spaced grid of ``steps`` scales in ``[lo, hi]`` is searched for the smallest worst-case coverage
+    error ``max_q |cov_s(q) - q|`` (ties: the smallest summed error), then refined once on a grid 20x finer
+    around the best point. Coverage is monotone in ``s``, so the grid search cannot miss a better basin.
+    """
+    if not levels or any(not (0.0 < q < 1.0) for q in levels):
+        raise OptionError(f"calibration levels must lie strictly between 0 and 1, got {levels}")
+    y = torch.as_tensor(y)
+    ok = torch.isfinite(y.reshape(-1))
+    if int(ok.sum()) == 0:
+        raise OptionError("calibration needs at least one finite target")
+    flat = mogel.MoGParams(**{f: getattr(params, f).reshape(-1, getattr(params, f).shape[-1])[ok]
+                              for f in ("logits", "p", "gamma", "nu", "alpha", "beta")})
+    pit = _PIT(flat, y.reshape(-1)[ok])
+
+    def cov(s: float) -> dict[float, float]:
+        u = pit(s)
+        return {q: coverage_from_pit(u, q) for q in levels}
+
+    def err(c: dict[float, float]) -> tuple[float, float]:
+        d = [abs(c[q] - q) for q in levels]
+        return max(d), sum(d)
+
+    grid = np.geomspace(lo, hi, steps)
+    scores = [err(cov(float(s))) for s in grid]
+    best = int(min(range(len(grid)), key=lambda i: scores[i]))
+    ratio = float(grid[1] / grid[0])
+    fine = np.geomspace(grid[best] / ratio, grid[best] * ratio, 41)
+    s_best = float(min(fine, key=lambda s: err(cov(float(s)))))
+    return Calibration(scale=s_best, before=cov(1.0), after=cov(s_best), n=int(ok.sum()), grid=[float(g) for g in grid])

@@ -1,0 +1,95 @@
+"""Post-hoc calibration: mogel.rescale and calibration.fit_scale."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stereo_unc import mogel
+from stereo_unc.calibration import coverage_from_pit, fit_scale
+from stereo_unc.errors import OptionError
+
+
+def _params(n=4000, K=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    raw = torch.randn(n, 1 + 4 * K, generator=g, dtype=torch.float64)
+    raw[:, 0] = 0.0
+    raw[:, 1 + 2 * K:1 + 3 * K] += 2.0  # alpha well above 1
+    return mogel.activate(raw, K)
+
+
+def test_rescale_scales_variances_and_intervals():
+    p = _params(50)
+    q = mogel.rescale(p, 3.0)
+    m0, m1 = mogel.moments(p), mogel.moments(q)
+    assert torch.allclose(m1.aleatoric, 9 * m0.aleatoric) and torch.allclose(m1.epistemic, 9 * m0.epistemic)
+    lo0, hi0 = mogel.interval(p, 0.9)
+    lo1, hi1 = mogel.interval(q, 0.9)
+    assert torch.allclose(hi1 - lo1, 3 * (hi0 - lo0), rtol=1e-6)
+    y = torch.linspace(-2, 2, 50, dtype=torch.float64)
+    assert torch.allclose(mogel.mixture_cdf(q, 3 * y), mogel.mixture_cdf(p, y), atol=1e-10)
+    assert mogel.rescale(p, 1.0) is p
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(OptionError):
+            mogel.rescale(p, bad)
+
+
+def _sample(p: mogel.MoGParams, seed: int) -> torch.Tensor:
+    """Draws from each target's Student-t mixture."""
+    rng = np.random.default_rng(seed)
+    pk = p.p.numpy()
+    k = np.array([rng.choice(pk.shape[1], p=row / row.sum()) for row in pk])
+    idx = np.arange(len(k))
+    t = rng.standard_t(p.df().numpy()[idx, k])
+    return p.gamma[:, 0] + torch.from_numpy(t) * p.scale()[idx, k]
+
+
+def test_fit_recovers_a_known_miscalibration():
+    p = _params()
+    y = _sample(p, 1) * 2.5  # the truth is 2.5x wider than the prediction
+    cal = fit_scale(p, y)
+    assert cal.scale == pytest.approx(2.5, rel=0.08)
+    assert cal.before[0.68] < 0.5 and cal.before[0.95] < 0.85
+    assert abs(cal.after[0.68] - 0.68) < 0.02 and abs(cal.after[0.95] - 0.95) < 0.02
+    # and a calibrated one stays put
+    assert fit_scale(p, _sample(p, 2)).scale == pytest.approx(1.0, rel=0.08)
+
+
+def test_fit_ignores_non_finite_targets_and_rejects_empty():
+    p = _params(200)
+    y = _sample(p, 3)
+    y2 = y.clone()
+    y2[::3] = float("nan")
+    keep = torch.isfinite(y2)
+    sub = mogel.MoGParams(**{f: getattr(p, f)[keep] for f in ("logits", "p", "gamma", "nu", "alpha", "beta")})
+    assert fit_scale(p, y2).scale == fit_scale(sub, y[keep]).scale
+    with pytest.raises(OptionError):
+        fit_scale(p, torch.full_like(y, float("nan")))
+
+
+def test_coverage_from_pit():
+    u = np.array([0.5, 0.6, 0.9, 0.01])
+    assert coverage_from_pit(u, 0.5) == 0.5
+    assert coverage_from_pit(u, 0.99) == 1.0
+
+
+def test_predictor_applies_the_scale(tmp_path, small_pair):
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.models.registry import create_model
+    from stereo_unc.training.checkpoint import FORMAT, save_atomic
+
+    torch.manual_seed(0)
+    m = create_model("hybrid-sgbm", {"K": 3, "width": 8, "levels": 3})
+    paths = []
+    for s in (1.0, 2.0):
+        path = tmp_path / f"s{s}.pt"
+        save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm",
+                     "model_config": dict(m.cfg.to_dict(), calibration_scale=s), "state_dict": m.state_dict()}, path)
+        paths.append(path)
+    left, right, _ = small_pair
+    a, b = (Predictor(str(p), threads=1).predict(left, right, max_disp=32) for p in paths)
+    assert np.array_equal(a.disparity, b.disparity)
+    np.testing.assert_allclose(b.aleatoric, 4 * a.aleatoric, rtol=1e-5)
+    np.testing.assert_allclose(b.epistemic, 4 * a.epistemic, rtol=1e-5)
+    assert Predictor(str(paths[1]), threads=1).describe()["calibration_scale"] == 2.0
