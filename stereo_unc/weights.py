@@ -284,7 +284,11 @@ def load_weights(spec: str) -> LoadedWeights:
         raise WeightsError(f"{p}: not a stereo-unc or STTR checkpoint")
     rec = get_record(spec)
     if rec.kind == "classical":
-        return LoadedWeights(None, rec.name, "", rec.name, {"format": "classical"})
+        unknown = set(rec.config) - {"pad_left"}
+        if unknown:
+            raise WeightsError(f"{rec.name}: classical weights record config has unknown keys {sorted(unknown)}")
+        return LoadedWeights(None, rec.name, "", rec.name,
+                             {"format": "classical", "pad_left": bool(rec.config.get("pad_left", False))})
     digest = verify(rec)
     obj = _load_file(rec.path)
     if is_ours(obj):

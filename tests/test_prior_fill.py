@@ -95,3 +95,13 @@ def test_init_from_widens_new_input_channels(tmp_path):
         b = wide(left, right, prior_disp=prior, prior_valid=valid)
     assert not torch.equal(a["disp"], prior[:, 0])
     assert torch.allclose(a["disp"], b["disp"], atol=1e-6) and torch.allclose(a["mog_raw"], b["mog_raw"], atol=1e-6)
+
+
+def test_sgbm_pad_record_is_the_padded_prior():
+    from stereo_unc.inference.predictor import Predictor
+
+    left, right, _ = _shifted_pair()
+    got = Predictor("sgbm-pad", threads=1).predict(left, right, max_disp=48).disparity
+    assert np.array_equal(got, sgbm(left, right, 48, pad_left=True).disparity)
+    stock = Predictor("sgbm", threads=1).predict(left, right, max_disp=48).disparity
+    assert np.array_equal(stock, sgbm(left, right, 48).disparity)

@@ -282,7 +282,7 @@ class Predictor:
                                    out=batched[0], index=batched[1])
             return self._finish(maps, band_sums, {}, keep_params, timings, t)
         if self.model is None:
-            res = sgbm(left, right, md)
+            res = sgbm(left, right, md, pad_left=bool(self.loaded.info.get("pad_left", False)))
             timings["sgbm"] = time.perf_counter() - t
             return Prediction(disparity=res.disparity, valid=res.valid,
                               meta={"outputs": ["disparity"], "notes": ["SGBM has no uncertainty outputs"]})
