@@ -52,6 +52,13 @@ def test_unknown_override_is_an_error():
         load_config("hybrid-sgbm", ["optim.nope=1"])
 
 
+def test_run_dir_named_like_a_bundled_config_does_not_shadow_it(tmp_path, monkeypatch):
+    (tmp_path / "hybrid-sgbm-fill").mkdir()  # e.g. --run-dir hybrid-sgbm-fill, then --config hybrid-sgbm-fill
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config("hybrid-sgbm-fill")
+    assert cfg["model"]["config"]["fill_features"] is True and cfg["model"]["config"]["sgbm_pad"] is True
+
+
 def test_torchrun_two_cpu_processes_identical_weights(tmp_path):
     args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
             "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(tmp_path / "ddp"),

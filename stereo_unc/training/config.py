@@ -86,7 +86,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     cfg = copy.deepcopy(DEFAULTS)
     if path:
         p = Path(path)
-        if not p.exists() and (CONFIG_DIR / f"{path}.toml").exists():
+        if not p.is_file() and (CONFIG_DIR / f"{path}.toml").is_file():  # a run dir of that name must not shadow it
             p = CONFIG_DIR / f"{path}.toml"
         if not p.is_file():
             raise InputNotFoundError(f"training config not found: {path}")
