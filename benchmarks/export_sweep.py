@@ -90,8 +90,8 @@ def main() -> None:
             e = np.concatenate([np.abs(o["disp"][0].numpy() - b["disp"][0].numpy())[np.isfinite(b["disp"][0].numpy())]
                                 for o, b in zip(_run(m, vset), vset, strict=True)])
             row[f"{key}_epe"], row[f"{key}_bad3"] = float(e.mean()), float((e > 3).mean() * 100)
-        row["score"] = float(np.mean([row[f"{k}_epe"] / stock[k]["prior_epe"] + row[f"{k}_bad3"] / stock[k]["prior_bad3"]
-                                      for k in sets]))
+        row["score"] = float(np.mean([row[f"{k}_epe"] / stock[k]["prior_epe"]
+                                      + row[f"{k}_bad3"] / stock[k]["prior_bad3"] for k in sets]))
         rows.append(row)
         print(f"trusted {trusted or 'free'} hole {hole or 'free'}: A EPE {row['A_epe']:.3f} bad3 {row['A_bad3']:.2f}"
               f" | B EPE {row['B_epe']:.3f} bad3 {row['B_bad3']:.2f} | score {row['score']:.4f}", flush=True)
@@ -116,7 +116,8 @@ def main() -> None:
         p, y = pit_sets["B"]
         u = mogel.mixture_cdf(mogel.rescale(p, s), y).double().numpy()
         cov_b[s] = {q: coverage_from_pit(u, q) for q in LEVELS}
-    print(f"chosen (lowest score; prior alone = 2): trusted_residual {best['trusted_residual']} hole_residual {best['hole_residual']}")
+    print(f"chosen (lowest score; prior alone = 2): trusted_residual {best['trusted_residual']} "
+          f"hole_residual {best['hole_residual']}")
     print(f"calibration scale {cal.scale:.4f} fitted on set A ({cal.n} pixels): coverage 68/95 "
           f"{cal.before[0.68]:.3f}/{cal.before[0.95]:.3f} -> {cal.after[0.68]:.3f}/{cal.after[0.95]:.3f}; "
           f"set B {cov_b[1.0][0.68]:.3f}/{cov_b[1.0][0.95]:.3f} -> {cov_b[cal.scale][0.68]:.3f}/"
