@@ -15,7 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75)]
+COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+           (227, 119, 194), (23, 190, 207)]
 
 
 #: a gap between two log records longer than this is a pause (a run resumed in a later session), not training
