@@ -425,7 +425,10 @@ def interval(params: MoGParams, level: float) -> tuple[Tensor, Tensor]:
         zq = ndtri(0.5 + level / 2.0)
         w = zq * (8.0 * df + 3.0) / (8.0 * df + 1.0)
         with np.errstate(over="ignore"):
-            log_qk = np.log(s) + 0.5 * np.log(df * np.expm1(np.minimum(w * w / df, 700.0)))
+            t2 = df * np.expm1(np.minimum(w * w / df, 700.0))
+        # expm1 underflows for huge df or a level near 0: the normal limit t^2 -> w^2, floored (a start value only)
+        t2 = np.maximum(np.where(t2 > 0, t2, w * w), 1e-300)
+        log_qk = np.log(s) + 0.5 * np.log(t2)
         q = np.exp((p * log_qk).sum(1))
         lo_b = np.zeros(n)
         hi_b = np.full(n, np.inf)
