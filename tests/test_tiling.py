@@ -29,7 +29,8 @@ def test_rows_for_budget():
     assert rows_for_budget(100, 1000, cost, 100, overlap=20) is None
 
 
-def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path):
+@pytest.mark.parametrize("extra", [{}, {"sgbm_pad": True, "fill_features": True}], ids=["first", "fill"])
+def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path, extra):
     import torch
 
     from stereo_unc.data.synthetic import SynthConfig, render_pair
@@ -37,7 +38,7 @@ def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path):
     from stereo_unc.training.checkpoint import FORMAT, save_atomic
 
     torch.manual_seed(0)
-    model = create_model("hybrid-sgbm", {"K": 3, "width": 8, "levels": 3})
+    model = create_model("hybrid-sgbm", {"K": 3, "width": 8, "levels": 3, **extra})
     torch.nn.init.normal_(model.refine.res_head.weight, std=0.5)  # a residual that depends on context
     save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": model_config(model),
                  "state_dict": model.state_dict()}, tmp_path / "m.pt")
@@ -48,7 +49,8 @@ def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path):
     assert tiled.meta["tiling"]["bands"] == 4
     diff = np.abs(full.disparity - tiled.disparity)
     res = p.predict(s["left"], s["right"], max_disp=32)
-    assert np.abs(res.disparity - Predictor("sgbm").predict(s["left"], s["right"], max_disp=32).disparity).mean() > 0.3
+    prior = "sgbm-pad" if extra else "sgbm"
+    assert np.abs(res.disparity - Predictor(prior).predict(s["left"], s["right"], max_disp=32).disparity).mean() > 0.3
     assert diff.mean() <= 0.1
     assert np.abs(full.epistemic - tiled.epistemic).mean() <= 0.1 * np.abs(full.epistemic).mean()
     for k in ("pi", "epistemic_image", "aleatoric_image"):
