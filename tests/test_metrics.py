@@ -193,6 +193,7 @@ def test_middlebury_hand_values() -> None:
     a = r["all"]
     assert a["bad-0.5"] == pytest.approx(80) and a["bad-1"] == pytest.approx(60)
     assert a["bad-2"] == pytest.approx(40) and a["bad-4"] == pytest.approx(20)
+    assert a["bad-3"] == pytest.approx(20)  # |err| = 3 exactly is not > 3
     assert a["avgerr"] == pytest.approx(10.5 / 5, rel=1e-6)
     assert a["rms"] == pytest.approx(np.sqrt(36.83 / 5), rel=1e-6)
     assert a["A50"] == pytest.approx(1.5) and a["A90"] == pytest.approx(5) and a["A99"] == pytest.approx(5)

@@ -184,7 +184,8 @@ class DisparityScorer:
             return [
                 "MiddEval3: bad-t = % of pixels with |err| > t (holes count as bad only without filling; "
                 "here holes are filled like the KITTI devkit), avgerr, rms, A50..A99 quantiles of |err|; "
-                "nonocc = mask0nocc == 255, all = finite GT; predictions clipped to [0, ndisp]",
+                "nonocc = mask0nocc == 255, all = finite GT; predictions clipped to [0, ndisp]; bad-3 is reported "
+                "beside MiddEval3's own thresholds (0.5/1/2/4) but is not one of them",
                 "GT is the resolution folder's own disp0GT.pfm (scale 1: Q numbers are Q-resolution numbers)",
                 "aggregate = plain mean of per-scene values (the official weighted average is not applied)",
             ]

@@ -48,6 +48,8 @@ __all__ = [
 KITTI_ABS_THRESH = 3.0
 KITTI_REL_THRESH = 0.05
 MIDDLEBURY_BAD = (0.5, 1.0, 2.0, 4.0)
+#: not a MiddEval3 threshold: bad-3, the metric most stereo papers (and issue 6's targets) quote for Middlebury
+MIDDLEBURY_EXTRA_BAD = (3.0,)
 MIDDLEBURY_QUANTILES = (0.5, 0.9, 0.95, 0.99)
 ETH3D_BAD = (1.0, 2.0, 4.0)
 KITTI_BAD = (1.0, 2.0, 3.0)
@@ -352,7 +354,8 @@ def middlebury_metrics(
     pred: np.ndarray, gt: np.ndarray, nonocc: np.ndarray | None = None, *, scale: int | None = None,
     ndisp: float | None = None, fill: bool = True, rounddisp: bool = False,
 ) -> dict[str, Any]:
-    """MiddEval3 metrics of one scene: bad 0.5/1/2/4 (%), avgerr, rms, A50/A90/A95/A99 on nonocc and all.
+    """MiddEval3 metrics of one scene: bad 0.5/1/2/4 (%), avgerr, rms, A50/A90/A95/A99 on nonocc and all,
+    plus bad-3 (the same rule at 3 px; not an official MiddEval3 threshold).
 
     ``gt`` is at the evaluated resolution.  ``pred`` may be smaller by ``scale`` (1, 2, 4; inferred from
     the shapes when ``None``) and is then read like ``evaldisp`` does (:func:`sdk_upsample`).  As in
@@ -385,7 +388,7 @@ def middlebury_metrics(
         est = np.where(valid_est, np.clip(est, 0, np.float32(scale * ndisp)), est).astype(np.float32)
     if rounddisp:
         est = np.where(valid_est, np.round(est), est).astype(np.float32)
-    out = _regions_metrics(est, valid_est, g, nonocc, MIDDLEBURY_BAD, MIDDLEBURY_QUANTILES)
+    out = _regions_metrics(est, valid_est, g, nonocc, MIDDLEBURY_BAD + MIDDLEBURY_EXTRA_BAD, MIDDLEBURY_QUANTILES)
     orig_up = np.repeat(np.repeat(orig_valid_lr, scale, axis=0), scale, axis=1)
     vg = np.isfinite(g)
     out["density"] = _pct(int((orig_up & vg).sum()), int(vg.sum()))

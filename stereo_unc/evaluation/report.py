@@ -46,7 +46,7 @@ _KITTI: list[Column] = [
     ("bad-3", ("bad-3",)),
     ("density %", ("density",)),
 ]
-_MIDDLEBURY: list[Column] = [(f"bad-{t}", (f"bad-{t}",)) for t in ("0.5", "1", "2", "4")] + [
+_MIDDLEBURY: list[Column] = [(f"bad-{t}", (f"bad-{t}",)) for t in ("0.5", "1", "2", "3", "4")] + [
     ("avgerr", ("avgerr",)),
     ("rms", ("rms",)),
     ("A50", ("A50",)),
