@@ -57,15 +57,17 @@ def main() -> None:
     torch.set_num_threads(1)
     ck = load_safely(args.checkpoint)
     tc = json.loads(ck["train_config"])
-    overrides = [f"model.config.{k}={json.dumps(v)}" for k, v in ck["model_config"].items()
-                 if isinstance(v, bool)]
-    base = [f"data.height={tc['data']['height']}", f"data.width={tc['data']['width']}",
-            f"data.max_disp={tc['data']['max_disp']}"] + overrides
-    sets = {"A": validation_batches(load_config("hybrid-sgbm", base + [f"data.val_size={tc['data']['val_size']}",
-                                                                   f"data.val_seed={tc['data']['val_seed']}"]), True),
-            "B": validation_batches(load_config("hybrid-sgbm", overrides + [
-                "data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
-                "data.max_disp=160"]), True)}
+
+    def val_set(*overrides: str) -> list[dict[str, torch.Tensor]]:
+        cfg = load_config("hybrid-sgbm", list(overrides))
+        cfg["model"] = {"name": ck["model_name"], "config": ck["model_config"]}  # the prior this model uses
+        return validation_batches(cfg, True)
+
+    d = tc["data"]
+    sets = {"A": val_set(f"data.height={d['height']}", f"data.width={d['width']}", f"data.max_disp={d['max_disp']}",
+                         f"data.val_size={d['val_size']}", f"data.val_seed={d['val_seed']}"),
+            "B": val_set("data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
+                         "data.max_disp=160")}
     stock = {}
     for key, vset in sets.items():
         e_s, e_p = [], []

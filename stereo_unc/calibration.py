@@ -13,7 +13,7 @@ interval has to be solved for: ``F_s(y) = F(gamma + (y - gamma) / s)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -33,7 +33,6 @@ class Calibration:
     before: dict[float, float]
     after: dict[float, float]
     n: int
-    grid: list[float] = field(default_factory=list, repr=False)
 
     def to_dict(self) -> dict[str, object]:
         return {"scale": self.scale, "n": self.n,
@@ -95,4 +94,4 @@ def fit_scale(params: mogel.MoGParams, y: torch.Tensor, levels: tuple[float, ...
     ratio = float(grid[1] / grid[0])
     fine = np.geomspace(grid[best] / ratio, grid[best] * ratio, 41)
     s_best = float(min(fine, key=lambda s: err(cov(float(s)))))
-    return Calibration(scale=s_best, before=cov(1.0), after=cov(s_best), n=int(ok.sum()), grid=[float(g) for g in grid])
+    return Calibration(scale=s_best, before=cov(1.0), after=cov(s_best), n=int(ok.sum()))

@@ -52,17 +52,7 @@ def clean_prior(
     predictor: Any, left: np.ndarray, right: np.ndarray, max_disp: int
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The SGBM prior of an SGBM-prior hybrid model on the clean uint8 pair (``None`` for other models)."""
-    from stereo_unc.models.hybrid import classical_prior
-
-    model = predictor.model
-    if predictor.family != "hybrid" or getattr(model.cfg, "prior", None) != "sgbm":
-        return None
-    res = classical_prior(model.cfg, left, right, max_disp)
-    dev = predictor.device
-    return (
-        torch.from_numpy(res.disparity)[None, None].to(dev),
-        torch.from_numpy(res.valid.astype(np.float32))[None, None].to(dev),
-    )
+    return predictor.prior_for(left, right, max_disp) if predictor.has_sgbm_prior else None
 
 
 def fgsm_signs(
@@ -180,8 +170,7 @@ def evaluate_fgsm(
         "adversarial images kept in float",
         "mean_epistemic / mean_aleatoric: mean per-pixel variance (px^2) over all pixels, mean over images",
     ]
-    has_sgbm_prior = predictor.family == "hybrid" and getattr(predictor.model.cfg, "prior", None) == "sgbm"
-    if has_sgbm_prior:
+    if predictor.has_sgbm_prior:
         notes.append(
             "the SGBM prior is not differentiable: it is computed on the CLEAN pair and kept fixed; only "
             "the network's image input is attacked"

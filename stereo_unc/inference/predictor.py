@@ -20,7 +20,7 @@ from stereo_unc import mogel
 from stereo_unc.errors import InvalidInputError, OptionError
 from stereo_unc.inference.sgbm import num_disparities, sgbm
 from stereo_unc.models import api
-from stereo_unc.models.hybrid import classical_prior
+from stereo_unc.models.hybrid import prior_tensors
 from stereo_unc.weights import LoadedWeights, load_weights
 
 MIN_SIZE = 32  # smallest height / width any model accepts
@@ -108,6 +108,16 @@ class Predictor:
     @property
     def name(self) -> str:
         return self.loaded.name
+
+    @property
+    def has_sgbm_prior(self) -> bool:
+        """Whether the model takes a classical SGBM prior as input (hybrid-sgbm family)."""
+        return self.family == "hybrid" and getattr(self.model.cfg, "prior", None) == "sgbm"
+
+    def prior_for(self, left: np.ndarray, right: np.ndarray, md: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model's classical prior for one uint8 pair, as [1,1,H,W] tensors on the device."""
+        d, v = prior_tensors(self.model.cfg, left, right, md)
+        return d[None].to(self.device), v[None].to(self.device)
 
     @property
     def has_uncertainty(self) -> bool:
@@ -214,18 +224,15 @@ class Predictor:
             meta: dict[str, Any] = {"input_size": [left.shape[1], left.shape[0]], "scale": 1.0}
             mds.append(self._range(left, right, max_disp, 1.0, meta))
             metas.append(meta)
-            if self.family == "hybrid" and self.model.cfg.prior == "sgbm":
+            if self.has_sgbm_prior:
                 t = time.perf_counter()
-                res = classical_prior(self.model.cfg, left, right, mds[-1])
-                priors.append((torch.from_numpy(res.disparity)[None, None],
-                               torch.from_numpy(res.valid.astype(np.float32))[None, None]))
+                priors.append(self.prior_for(left, right, mds[-1]))
                 t_sgbm += time.perf_counter() - t
         lt = torch.cat([to_tensor(a, self.device) for a in lefts])
         rt = torch.cat([to_tensor(b, self.device) for b in rights])
         prior = None
         if priors:
-            prior = (torch.cat([p[0] for p in priors]).to(self.device),
-                     torch.cat([p[1] for p in priors]).to(self.device))
+            prior = (torch.cat([p[0] for p in priors]), torch.cat([p[1] for p in priors]))
         t = time.perf_counter()
         out = self.forward(lt, rt, max(mds), prior)
         t_net = time.perf_counter() - t
@@ -288,10 +295,8 @@ class Predictor:
                               meta={"outputs": ["disparity"], "notes": ["SGBM has no uncertainty outputs"]})
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
         prior = None
-        if self.family == "hybrid" and self.model.cfg.prior == "sgbm":
-            res = classical_prior(self.model.cfg, left, right, md)
-            prior = (torch.from_numpy(res.disparity)[None, None].to(self.device),
-                     torch.from_numpy(res.valid.astype(np.float32))[None, None].to(self.device))
+        if self.has_sgbm_prior:
+            prior = self.prior_for(left, right, md)
             timings["sgbm"] = time.perf_counter() - t
             t = time.perf_counter()
         h = left.shape[0]

@@ -40,11 +40,18 @@ def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: boo
     """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32)."""
     nd = num_disparities(max_disp)
     if pad_left:
-        lp = cv2.copyMakeBorder(left, 0, 0, nd, 0, cv2.BORDER_CONSTANT, value=0)
-        rp = cv2.copyMakeBorder(right, 0, 0, nd, 0, cv2.BORDER_CONSTANT, value=0)
-        res = sgbm(lp, rp, max_disp)
-        raw = np.ascontiguousarray(res.raw[:, nd:])
-        return SGBMResult(raw=raw, valid=np.isfinite(raw), disparity=kitti_fill(raw, leftover=0.0))
+        pad = (0, 0, nd, 0)
+        lp = cv2.copyMakeBorder(left, *pad, cv2.BORDER_CONSTANT, value=0)
+        rp = cv2.copyMakeBorder(right, *pad, cv2.BORDER_CONSTANT, value=0)
+        raw = np.ascontiguousarray(_sgbm_raw(lp, rp, nd)[:, nd:])
+    else:
+        raw = _sgbm_raw(left, right, nd)
+    filled = kitti_fill(raw, leftover=0.0)  # the devkit's background interpolation
+    return SGBMResult(raw=raw, valid=np.isfinite(raw), disparity=filled)
+
+
+def _sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
+    """OpenCV's disparity with ``nd`` levels, invalid (and zero) pixels as NaN, float32."""
     bs = BLOCK_SIZE
     matcher = cv2.StereoSGBM_create(
         minDisparity=0,
@@ -62,8 +69,4 @@ def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: boo
     rb = np.ascontiguousarray(right[..., ::-1])
     raw16 = matcher.compute(lb, rb)
     d = raw16.astype(np.float32) / 16.0
-    valid = raw16 >= 0
-    valid &= d > 0
-    raw = np.where(valid, d, np.nan).astype(np.float32)
-    filled = kitti_fill(raw, leftover=0.0)  # the devkit's background interpolation
-    return SGBMResult(raw=raw, valid=valid, disparity=filled)
+    return np.where((raw16 >= 0) & (d > 0), d, np.nan).astype(np.float32)

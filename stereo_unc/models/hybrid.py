@@ -14,7 +14,7 @@ parameters (K responsibilities, nu, alpha, beta) per pixel: the raw layout of ``
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -28,6 +28,9 @@ from stereo_unc.models.matching import (
     local_cost,
     to_grey,
 )
+
+if TYPE_CHECKING:
+    from stereo_unc.inference.sgbm import SGBMResult
 
 
 @dataclass(frozen=True)
@@ -256,11 +259,19 @@ def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.cat([lv.clamp(min=0).log1p(), rv.clamp(min=0).log1p(), dl.log1p(), dr.log1p()], 1) / 4.0
 
 
-def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> Any:
-    """The SGBM prior of an SGBM-prior model for one uint8 RGB pair (an ``SGBMResult``)."""
+def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> SGBMResult:
+    """The SGBM prior of an SGBM-prior model for one uint8 RGB pair."""
     from stereo_unc.inference.sgbm import sgbm
 
     return sgbm(left, right, max_disp, pad_left=cfg.sgbm_pad)
+
+
+def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,
+                  max_disp: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`classical_prior` as the model's ``prior_disp`` / ``prior_valid`` inputs: two float32 CPU tensors
+    [1,H,W] (filled disparity, validity as 0/1)."""
+    res = classical_prior(cfg, left, right, max_disp)
+    return torch.from_numpy(res.disparity)[None], torch.from_numpy(res.valid.astype(np.float32))[None]
 
 
 def sgbm_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int,
@@ -270,9 +281,9 @@ def sgbm_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int,
     for lt, rt in zip(left, right, strict=True):
         lu = (lt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
         ru = (rt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
-        res = classical_prior(cfg or HybridConfig(), lu, ru, max_disp)
-        ds.append(torch.from_numpy(res.disparity))
-        vs.append(torch.from_numpy(res.valid.astype(np.float32)))
-    d = torch.stack(ds)[:, None].to(left.device, left.dtype)
-    v = torch.stack(vs)[:, None].to(left.device, left.dtype)
+        d, v = prior_tensors(cfg or HybridConfig(), lu, ru, max_disp)
+        ds.append(d)
+        vs.append(v)
+    d = torch.stack(ds).to(left.device, left.dtype)
+    v = torch.stack(vs).to(left.device, left.dtype)
     return d, v

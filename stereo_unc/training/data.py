@@ -19,14 +19,20 @@ def sgbm_range(max_gt: float, u: float) -> int:
     return max(32, int(math.ceil(max(max_gt, 1.0) * u / 16.0)) * 16)
 
 
-def sgbm_pad(cfg: dict[str, Any]) -> bool:
-    """Whether the model of training config ``cfg`` runs its SGBM prior on left-padded views."""
-    return bool(cfg["model"]["config"].get("sgbm_pad", False))
+def prior_config(cfg: dict[str, Any], with_sgbm: bool) -> Any:
+    """The resolved model config of training config ``cfg`` (defaults + overrides) when the model takes an SGBM
+    prior, else ``None``: what :func:`stereo_unc.models.hybrid.prior_tensors` needs (e.g. ``sgbm_pad``)."""
+    if not with_sgbm:
+        return None
+    from stereo_unc.models.registry import config_for
+
+    return config_for(cfg["model"]["name"], cfg["model"]["config"])
 
 
 def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None,
-               pad: bool = False) -> dict[str, torch.Tensor]:
-    """uint8 views -> float [3,H,W] in [0,1]; GT disparity and occlusion; SGBM prior when asked."""
+               prior_cfg: Any = None) -> dict[str, torch.Tensor]:
+    """uint8 views -> float [3,H,W] in [0,1]; GT disparity and occlusion; the model's SGBM prior when asked
+    (``sgbm_max_disp`` levels, ``prior_cfg`` the model config)."""
     out = {
         "left": torch.from_numpy(np.ascontiguousarray(sample["left"])).permute(2, 0, 1).float() / 255.0,
         "right": torch.from_numpy(np.ascontiguousarray(sample["right"])).permute(2, 0, 1).float() / 255.0,
@@ -35,11 +41,10 @@ def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None,
     if "occ" in sample:
         out["occ"] = torch.from_numpy(np.asarray(sample["occ"], dtype=bool))
     if sgbm_max_disp:
-        from stereo_unc.inference.sgbm import sgbm
+        from stereo_unc.models.hybrid import HybridConfig, prior_tensors
 
-        res = sgbm(sample["left"], sample["right"], sgbm_max_disp, pad_left=pad)
-        out["prior_disp"] = torch.from_numpy(res.disparity)[None]
-        out["prior_valid"] = torch.from_numpy(res.valid.astype(np.float32))[None]
+        out["prior_disp"], out["prior_valid"] = prior_tensors(prior_cfg or HybridConfig(), sample["left"],
+                                                              sample["right"], sgbm_max_disp)
     return out
 
 
@@ -53,7 +58,7 @@ class SyntheticStream(Dataset):
         self.seed = seed
         self.with_sgbm = with_sgbm
         self.slack = tuple(d["sgbm_slack"])
-        self.pad = sgbm_pad(cfg)
+        self.prior_cfg = prior_config(cfg, with_sgbm)
 
     def __len__(self) -> int:  # effectively infinite; the sampler decides what is drawn
         return 2**62
@@ -66,7 +71,7 @@ class SyntheticStream(Dataset):
             u = np.random.default_rng(s ^ 0xABC).uniform(*self.slack)
             finite = sample["disp"][np.isfinite(sample["disp"])]
             nd = sgbm_range(float(finite.max()) if finite.size else 1.0, u)
-        return to_tensors(sample, nd, self.pad)
+        return to_tensors(sample, nd, self.prior_cfg)
 
 
 class RealCrops(Dataset):
@@ -85,7 +90,7 @@ class RealCrops(Dataset):
         self.seed = seed
         self.with_sgbm = with_sgbm
         self.slack = tuple(d["sgbm_slack"])
-        self.pad = sgbm_pad(cfg)
+        self.prior_cfg = prior_config(cfg, with_sgbm)
 
     def __len__(self) -> int:
         return 2**62
@@ -106,7 +111,7 @@ class RealCrops(Dataset):
         if self.with_sgbm:
             fin = crop["disp"][np.isfinite(crop["disp"])]
             nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
-        return to_tensors(crop, nd, self.pad)
+        return to_tensors(crop, nd, self.prior_cfg)
 
 
 class StepSampler(Sampler[int]):
@@ -135,9 +140,10 @@ def validation_batches(cfg: dict[str, Any], with_sgbm: bool) -> list[dict[str, t
     d = cfg["data"]
     synth = {"height": d["height"], "width": d["width"], "max_disp": float(d["max_disp"]), **d["synth"]}
     sc = SynthConfig.from_dict(synth)
+    pc = prior_config(cfg, with_sgbm)
     out = []
     for s in make_validation_set(int(d["val_size"]), sc, seed=int(d["val_seed"])):
         fin = s["disp"][np.isfinite(s["disp"])]
         nd = sgbm_range(float(fin.max()) if fin.size else 1.0, 1.2) if with_sgbm else None
-        out.append(collate([to_tensors(s, nd, sgbm_pad(cfg))]))
+        out.append(collate([to_tensors(s, nd, pc)]))
     return out
