@@ -3,11 +3,14 @@
     python benchmarks/export_sweep.py RUN_DIR/last.pt [--json OUT.json]
 
 1. Residual bounds: for each (trusted_residual, hole_residual) pair, EPE and bad-3 on the fixed synthetic
-   validation set of the checkpoint's own training config (set A) and on a second synthetic set (set B: 6 pairs,
-   256x512, seed 999), beside stock SGBM (the comparator) and the model's own prior. The pair with the lowest
-   set-A EPE is chosen.
+   validation set of the checkpoint's own training config with the default renderer (set A), on a second
+   synthetic set (set B: 6 pairs, 256x512, seed 999) and on road-like scenes (set C: 8 pairs, 256x768, disparities
+   to 192, every scene with a ground plane, windows on 30 % of the layers, seed 777), beside stock SGBM (the
+   comparator) and the model's own prior. Score = mean over the sets of EPE / prior EPE + bad-3 / prior bad-3
+   (the prior alone scores 2); the pair with the lowest score is chosen. The same score, at each checkpoint's
+   chosen bounds, decides between checkpoints.
 2. Calibration: with the chosen bounds, the scale of the predictive distribution is fitted on set A
-   (stereo_unc.calibration.fit_scale); coverage at 68 / 95 % before and after, on set A and on set B.
+   (stereo_unc.calibration.fit_scale); coverage at 68 / 95 % before and after, on every set.
 
 Prints the `stereo-unc weights export` flags to use. Real images are never read (evaluation fixtures only).
 """
@@ -67,7 +70,9 @@ def main() -> None:
     sets = {"A": val_set(f"data.height={d['height']}", f"data.width={d['width']}", f"data.max_disp={d['max_disp']}",
                          f"data.val_size={d['val_size']}", f"data.val_seed={d['val_seed']}"),
             "B": val_set("data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
-                         "data.max_disp=160")}
+                         "data.max_disp=160"),
+            "C": val_set("data.val_size=8", "data.val_seed=777", "data.height=256", "data.width=768",
+                         "data.max_disp=192", "data.synth.p_ground=1.0", "data.synth.p_window=0.3")}
     stock = {}
     for key, vset in sets.items():
         e_s, e_p = [], []
@@ -95,8 +100,8 @@ def main() -> None:
         row["score"] = float(np.mean([row[f"{k}_epe"] / stock[k]["prior_epe"]
                                       + row[f"{k}_bad3"] / stock[k]["prior_bad3"] for k in sets]))
         rows.append(row)
-        print(f"trusted {trusted or 'free'} hole {hole or 'free'}: A EPE {row['A_epe']:.3f} bad3 {row['A_bad3']:.2f}"
-              f" | B EPE {row['B_epe']:.3f} bad3 {row['B_bad3']:.2f} | score {row['score']:.4f}", flush=True)
+        per_set = " | ".join(f"{k} EPE {row[f'{k}_epe']:.3f} bad3 {row[f'{k}_bad3']:.2f}" for k in sets)
+        print(f"trusted {trusted or 'free'} hole {hole or 'free'}: {per_set} | score {row['score']:.4f}", flush=True)
     best = min(rows, key=lambda r: r["score"])
     m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=best["trusted_residual"],
                                             hole_residual=best["hole_residual"]))
@@ -113,24 +118,28 @@ def main() -> None:
             ys.append(g[idx])
         pit_sets[key] = (mogel.activate(torch.cat(ps), K), torch.cat(ys))
     cal = fit_scale(*pit_sets["A"])
-    cov_b = {}
-    for s in (1.0, cal.scale):
-        p, y = pit_sets["B"]
-        u = mogel.mixture_cdf(mogel.rescale(p, s), y).double().numpy()
-        cov_b[s] = {q: coverage_from_pit(u, q) for q in LEVELS}
+    cov_other: dict[str, dict[float, dict[float, float]]] = {}
+    for key in [k for k in sets if k != "A"]:
+        p, y = pit_sets[key]
+        cov_other[key] = {}
+        for s in (1.0, cal.scale):
+            u = mogel.mixture_cdf(mogel.rescale(p, s), y).double().numpy()
+            cov_other[key][s] = {q: coverage_from_pit(u, q) for q in LEVELS}
     print(f"chosen (lowest score; prior alone = 2): trusted_residual {best['trusted_residual']} "
           f"hole_residual {best['hole_residual']}")
     print(f"calibration scale {cal.scale:.4f} fitted on set A ({cal.n} pixels): coverage 68/95 "
-          f"{cal.before[0.68]:.3f}/{cal.before[0.95]:.3f} -> {cal.after[0.68]:.3f}/{cal.after[0.95]:.3f}; "
-          f"set B {cov_b[1.0][0.68]:.3f}/{cov_b[1.0][0.95]:.3f} -> {cov_b[cal.scale][0.68]:.3f}/"
-          f"{cov_b[cal.scale][0.95]:.3f}")
+          f"{cal.before[0.68]:.3f}/{cal.before[0.95]:.3f} -> {cal.after[0.68]:.3f}/{cal.after[0.95]:.3f}; " + "; ".join(
+              f"set {k} {c[1.0][0.68]:.3f}/{c[1.0][0.95]:.3f} -> {c[cal.scale][0.68]:.3f}/{c[cal.scale][0.95]:.3f}"
+              for k, c in cov_other.items()))
     print(f"export flags: --set trusted_residual={best['trusted_residual']} --set hole_residual="
           f"{best['hole_residual']} --set calibration_scale={cal.scale:.4f}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"checkpoint_step": ck.get("step"), "baselines": stock, "bounds": rows, "chosen": best,
                        "calibration": cal.to_dict(),
-                       "calibration_set_B": {f"{s:g}": {f"{q:g}": v for q, v in c.items()} for s, c in cov_b.items()}},
+                       "calibration_other_sets": {
+                           k: {f"{s:g}": {f"{q:g}": v for q, v in c.items()} for s, c in cs.items()}
+                           for k, cs in cov_other.items()}},
                       f, indent=1)
 
 

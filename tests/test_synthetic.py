@@ -300,3 +300,69 @@ def test_pool_with_two_workers_matches_serial(tmp_path) -> None:
     pool = load_pool(tmp_path / "p2")
     assert len(pool) == 3
     assert np.array_equal(pool[2]["disp"], render_pair(13, cfg)["disp"])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ground_scenes_match_right_view(seed: int) -> None:
+    """Road-like scenes (ground plane + standing objects) keep the exact ground truth."""
+    s = render_pair(seed, _exact_cfg(p_ground=1.0, ground_max_gy=0.5))
+    err = np.abs(s["left"].astype(np.float32) - _warp_right_to_left(s["right"], s["disp"])).mean(axis=2)
+    ok = _matchable(s)
+    assert ok.mean() > 0.2
+    assert np.median(err[ok]) < 1.0
+    err_half = np.abs(s["left"].astype(np.float32) - _warp_right_to_left(s["right"], s["disp"] + 0.5)).mean(axis=2)
+    assert err[ok].mean() < 0.7 * err_half[ok].mean()
+
+
+def test_ground_plane_has_vertical_disparity_gradient() -> None:
+    """With p_ground = 1 a large share of pixels lies on a surface whose disparity grows down the image
+    (dd/dy > 0.05, |dd/dx| small); without it such pixels are rare."""
+    def share(cfg: SynthConfig) -> float:
+        out = []
+        for seed in range(6):
+            d = render_pair(seed, cfg)["disp"]
+            gy = np.diff(d, axis=0)[:, :-1]
+            gx = np.diff(d, axis=1)[:-1]
+            out.append(float(((gy > 0.05) & (gy < 1.05) & (np.abs(gx) < 0.05)).mean()))
+        return float(np.mean(out))
+
+    with_ground = share(_exact_cfg(p_ground=1.0, n_layers=(0, 3)))
+    without = share(_exact_cfg(n_layers=(0, 3)))
+    assert with_ground > 0.25
+    assert with_ground > 3 * without
+
+
+def test_windows_show_content_at_another_disparity() -> None:
+    """A window changes both views only inside the layer's window region, leaves the ground truth alone, and
+    its content matches at the window's own disparity, not at the surface's."""
+    from stereo_unc.data import synthetic as syn
+
+    cfg = _exact_cfg(p_window=1.0, n_layers=(6, 8), height=128, width=256)
+    for seed in range(20):
+        layers, wc, _ = syn._build_scene(np.random.default_rng(seed), cfg)
+        if any(la.window is not None for la in layers):
+            break
+    with_win = syn._render_views(layers, cfg, wc)
+    for la in layers:
+        la.window = None
+    plain = syn._render_views(layers, cfg, wc)
+    for k in ("disp", "occ", "disp_right", "occ_right"):
+        assert np.array_equal(with_win[k], plain[k])
+    changed = np.abs(with_win["left"] - plain["left"]).max(axis=2) > 0.02
+    assert 0.001 < changed.mean() < 0.6
+    warped = _warp_right_to_left(with_win["right"] * 255, with_win["disp"])
+    err = np.abs(with_win["left"] * 255 - warped).mean(axis=2)
+    plain_err = np.abs(plain["left"] * 255 - _warp_right_to_left(plain["right"] * 255, plain["disp"])).mean(axis=2)
+    core = cv2.erode(changed.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    core &= ~plain["occ"] & ~_depth_edges(plain["disp"])
+    assert core.sum() > 20
+    assert err[core].mean() > 2 * plain_err[core].mean() + 1.0
+
+
+def test_road_options_validated() -> None:
+    from stereo_unc.errors import OptionError
+
+    with pytest.raises(OptionError, match="p_ground"):
+        SynthConfig(p_ground=1.5).validate()
+    with pytest.raises(OptionError, match="ground_max_gy"):
+        SynthConfig(ground_max_gy=0.0).validate()

@@ -90,6 +90,15 @@ class SynthConfig:
     blur_max: float = 0.9  # per view Gaussian blur sigma in [0, blur_max] px, with probability p_blur
     p_blur: float = 0.4
     vertical_misalign_max: float = 0.5  # right image only, |dy| <= this (px)
+    # road-like scenes (0 = off, the default, which keeps every earlier seed's scene unchanged)
+    #: per scene: a ground plane below a horizon, disparity growing down the image (d = lo + gy (y - y_h) +
+    #: gx x), under a far background; foreground objects stand on it (see :func:`_ground_layer`)
+    p_ground: float = 0.0
+    ground_max_gy: float = 1.0  # max dd/dy of the ground plane (px per row); dd/dx stays small
+    p_standing: float = 0.6  # in ground scenes, per foreground layer: stands on the ground (bottom touches it)
+    #: per foreground layer: a "window": an inner region whose two views show see-through / reflected content
+    #: that moves with another disparity, while the ground truth stays the surface (glass, mirrors, screens)
+    p_window: float = 0.0
 
     def validate(self) -> None:
         """Raise OptionError on inconsistent values."""
@@ -102,6 +111,11 @@ class SynthConfig:
         lo, hi = self.n_layers
         if lo < 0 or hi < lo:
             raise OptionError(f"n_layers must be a range (lo, hi) with 0 <= lo <= hi, got {self.n_layers}")
+        for name in ("p_ground", "p_standing", "p_window"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise OptionError(f"{name} must be a probability in [0, 1], got {getattr(self, name)}")
+        if not 0.0 < self.ground_max_gy <= 4.0:
+            raise OptionError(f"ground_max_gy must be in (0, 4] px per row, got {self.ground_max_gy}")
         if self.vertical_misalign_max < 0 or self.vertical_misalign_max > 2.0:
             raise OptionError(f"vertical_misalign_max must be in [0, 2] px, got {self.vertical_misalign_max}")
 
@@ -196,6 +210,17 @@ class _Field:
 
 
 @dataclass
+class _Window:
+    """See-through content inside a layer: ``alpha`` [h, w] on the layer's box; ``tex`` [h, wt, 3] on left-canvas
+    columns ``tx0 .. tx0 + wt``; the content sits at constant disparity ``disp`` (the layer's GT does not)."""
+
+    alpha: np.ndarray
+    tex: np.ndarray
+    tx0: int
+    disp: float
+
+
+@dataclass
 class _Layer:
     x0: int  # bbox in left-canvas coordinates
     y0: int
@@ -203,6 +228,7 @@ class _Layer:
     tex: np.ndarray  # [h, w, 3] float32
     fld: _Field
     order: float  # painter's order key (median disparity)
+    window: _Window | None = None
 
     @property
     def h(self) -> int:
@@ -305,8 +331,9 @@ def _build_scene(rng: np.random.Generator, cfg: SynthConfig) -> tuple[list[_Laye
     wc = w_img + int(math.ceil(scene_max)) + 2
     layers: list[_Layer] = []
 
-    # background surface: far part of the range, slanted or curved
-    bg_hi = lo + span * float(rng.uniform(0.15, 0.5))
+    ground = cfg.p_ground > 0 and rng.random() < cfg.p_ground  # no draw when off: old seeds stay the same
+    # background surface: far part of the range, slanted or curved (farther still behind a ground plane)
+    bg_hi = lo + span * float(rng.uniform(0.15, 0.5) if not ground else rng.uniform(0.02, 0.25))
     bg_d0 = float(rng.uniform(lo, bg_hi))
     bg = _random_field(rng, cfg, bg_d0, wc / 2.0, h_img / 2.0, max(wc, h_img), strong=rng.random() < 0.6)
     bg.fit(0, 0, wc - 1, h_img - 1, lo, bg_hi, cfg.max_slope)
@@ -315,6 +342,11 @@ def _build_scene(rng: np.random.Generator, cfg: SynthConfig) -> tuple[list[_Laye
     else:
         bg_tex = tx.sample_texture(h_img, wc, rng, weights=cfg.texture_weights)
     layers.append(_Layer(0, 0, np.ones((h_img, wc), np.float32), bg_tex, bg, order=-1e9))
+    gfld = None
+    if ground:
+        glayer = _ground_layer(rng, cfg, wc, lo, scene_max)
+        gfld = glayer.fld
+        layers.append(glayer)
 
     shapes = [s for s in SHAPES if cfg.shape_weights.get(s, 0) > 0]
     sw = np.array([cfg.shape_weights[s] for s in shapes], dtype=np.float64)
@@ -345,14 +377,111 @@ def _build_scene(rng: np.random.Generator, cfg: SynthConfig) -> tuple[list[_Laye
         y0 = int(np.clip(round(cy - bh / 2), 0, h_img - bh))
         fcx, fcy = x0 + bw / 2.0, y0 + bh / 2.0
         fld = _random_field(rng, cfg, d0, fcx, fcy, max(bw, bh), strong=shape == "surface")
+        if gfld is not None and rng.random() < cfg.p_standing:
+            fld = _standing_field(rng, cfg, gfld, fcx, y0 + bh - 1, fld)
         fld.fit(x0, y0, x0 + bw - 1, y0 + bh - 1, lo, scene_max, cfg.max_slope)
         alpha = _draw_mask(bh, bw, shape, rng)
         if float(alpha.max()) <= 0.0:
             continue
         tex = _layer_texture(bh, bw, rng, cfg)
-        layers.append(_Layer(x0, y0, alpha, tex, fld, order=float(fld(np.array(fcx), np.array(fcy)))))
+        win = None
+        if cfg.p_window > 0 and shape != "thin" and min(bw, bh) >= 12 and rng.random() < cfg.p_window:
+            win = _window(rng, cfg, alpha, x0, y0, fld)
+        layers.append(_Layer(x0, y0, alpha, tex, fld, order=float(fld(np.array(fcx), np.array(fcy))), window=win))
     layers[1:] = sorted(layers[1:], key=lambda la: la.order)
     return layers, wc, scene_max
+
+
+def _road_texture(h: int, w: int, y_h: float, rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
+    """Ground texture [h, w, 3]: asphalt-like low-contrast grain (often) with lane markings converging to a
+    vanishing point on the horizon row ``y_h``, or any texture of the generator."""
+    if rng.random() < 0.4:
+        return tx.sample_texture(h, w, rng, weights=cfg.texture_weights)
+    base = float(rng.uniform(0.2, 0.6))
+    amp = float(rng.uniform(0.03, 0.2))
+    grain = tx.multiscale_noise(h, w, rng, min_scale=1.0, max_scale=float(rng.uniform(4.0, 64.0)))
+    img = np.clip(base + amp * (grain - 0.5), 0.0, 1.0)[..., None] * (
+        1.0 + rng.uniform(-0.05, 0.05, 3).astype(np.float32))[None, None, :]
+    img = np.ascontiguousarray(np.clip(img, 0.0, 1.0), dtype=np.float32)
+    if rng.random() < 0.7:
+        marks = np.zeros((h, w), np.uint8)
+        vx = float(rng.uniform(0.0, w))
+        sub = 16
+        for _ in range(int(rng.integers(1, 5))):
+            xb = float(rng.uniform(-0.5 * w, 1.5 * w))  # where the line meets the bottom row
+            half = float(rng.uniform(1.5, 8.0))  # half width at the bottom row; zero at the horizon
+            top = max(y_h, 0.0)
+            t = (top - y_h) / max(h - 1 - y_h, 1e-3)
+            pts = [(vx + t * (xb - vx) - t * half, top), (vx + t * (xb - vx) + t * half, top),
+                   (xb + half, h - 1.0), (xb - half, h - 1.0)]
+            poly = np.array([[[int(round(a * sub)), int(round(b * sub))] for a, b in pts]], np.int32)
+            cv2.fillPoly(marks, poly, 255, cv2.LINE_AA, 4)
+        m = marks.astype(np.float32) / 255.0
+        if rng.random() < 0.5:  # dashed: dashes evenly spaced in depth (1 / (y - y_h))
+            yy = np.arange(h, dtype=np.float32)[:, None] - np.float32(y_h)
+            depth = 1.0 / np.maximum(yy, 1.0)
+            period = float(rng.uniform(0.02, 0.1))
+            m = m * ((depth / period) % 1.0 < 0.5)
+        img = img + m[..., None] * (float(rng.uniform(0.7, 1.0)) - img)
+    return img
+
+
+def _ground_layer(rng: np.random.Generator, cfg: SynthConfig, wc: int, lo: float, scene_max: float) -> _Layer:
+    """A ground plane over the whole canvas below a horizon row y_h (possibly above the crop): the disparity
+    rises from ``lo`` at the horizon to a large value at the bottom row (dd/dy up to ``ground_max_gy``) with a
+    small dd/dx (camera roll), like a road seen from a vehicle. The far background hides it where it is nearer."""
+    h = cfg.height
+    y_h = float(rng.uniform(-0.3, 0.6) * h)
+    d_bottom = lo + (scene_max - lo) * float(rng.uniform(0.35, 1.0))
+    gy = min((d_bottom - lo) / max(h - 1 - y_h, 1.0), cfg.ground_max_gy)
+    gx = float(rng.uniform(-0.04, 0.04)) * min(gy, 1.0)
+    fld = _Field(d0=lo, cx=wc / 2.0, cy=y_h, gx=gx, gy=gy, lo=lo, hi=scene_max)
+    rows = np.arange(h, dtype=np.float32)[:, None] - np.float32(y_h)
+    alpha = np.broadcast_to(np.clip(rows - 1.0, 0.0, 1.0), (h, wc)).astype(np.float32)
+    tex = _road_texture(h, wc, y_h, rng, cfg)
+    return _Layer(0, 0, alpha, tex, fld, order=-1e8)
+
+
+def _standing_field(rng: np.random.Generator, cfg: SynthConfig, ground: _Field, cx: float, y_bottom: float,
+                    fallback: _Field) -> _Field:
+    """Field of an object standing on the ground: its disparity is the ground's at its bottom row, constant
+    (a fronto-parallel face) or gently slanted in x (a side face); ``fallback`` when that row is above the
+    horizon (nothing to stand on)."""
+    d = float(ground(np.array(cx), np.array(y_bottom)))
+    if d <= ground.lo + 1.0:
+        return fallback
+    f = _Field(d0=d, cx=cx, cy=y_bottom)
+    if rng.random() < 0.35:
+        f.gx = float(rng.uniform(-0.5, 0.5) * cfg.max_slope)
+    return f
+
+
+def _window(rng: np.random.Generator, cfg: SynthConfig, alpha: np.ndarray, x0: int, y0: int,
+            fld: _Field) -> _Window | None:
+    """An inner region of a layer (half its box or less, inside its matte) showing tinted content at a constant
+    disparity other than the surface's: what is seen through glass or reflected in it."""
+    bh, bw = alpha.shape
+    ww, wh = int(bw * rng.uniform(0.25, 0.7)), int(bh * rng.uniform(0.2, 0.6))
+    if ww < 4 or wh < 4:
+        return None
+    wx, wy = int(rng.integers(0, bw - ww + 1)), int(rng.integers(0, bh - wh + 1))
+    shape = "surface" if rng.random() < 0.6 else "ellipse"
+    win = np.zeros((bh, bw), np.float32)
+    win[wy:wy + wh, wx:wx + ww] = _draw_mask(wh, ww, shape, rng)
+    win *= (alpha >= 0.99)
+    if float(win.max()) <= 0.0:
+        return None
+    d_surf = float(fld(np.array(x0 + wx + ww / 2.0), np.array(y0 + wy + wh / 2.0)))
+    d_win = d_surf * float(rng.uniform(0.1, 0.7)) if rng.random() < 0.8 else d_surf * float(rng.uniform(1.1, 1.4))
+    d_win = float(min(d_win, fld.hi))
+    # content columns u: x in the left view, xr + d_win in the right view (xr = x - d_surf(x) >= x - fld.hi)
+    tx0 = int(math.floor(x0 - fld.hi - 2))
+    wt = (x0 - tx0) + bw + int(math.ceil(d_win)) + 4
+    tex = tx.sample_texture(bh, wt, rng, weights=cfg.texture_weights)
+    tint = rng.uniform(0.0, 0.35, 3).astype(np.float32)
+    mix = float(rng.uniform(0.4, 0.9))
+    tex = np.ascontiguousarray(mix * tex + (1.0 - mix) * tint[None, None, :], dtype=np.float32)
+    return _Window(win, tex, tx0, d_win)
 
 
 # ------------------------------------------------------------------------------------------ rendering
@@ -419,6 +548,9 @@ def _render_views(layers: list[_Layer], cfg: SynthConfig, wc: int) -> dict[str, 
         t = cv2.remap(la.tex, mapx, mapy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         sl = (slice(la.y0, la.y0 + la.h), slice(rx0, rx1))
         _composite(right, zr, idr, sl, a, t, dr, idx)
+    for idx, la in enumerate(layers):
+        if la.window is not None:
+            _paint_window(left, right, idl, idr, zr, la, idx)
     # occlusion of the left view
     xs = np.arange(w, dtype=np.float32)[None, :]
     rows = np.arange(h)[:, None]
@@ -431,6 +563,33 @@ def _render_views(layers: list[_Layer], cfg: SynthConfig, wc: int) -> dict[str, 
     xli = np.clip(np.rint(xlp), 0, w - 1).astype(np.int64)
     occ_r = out_r | ((idl[rows, xli] != idr) & (zl[rows, xli] > zr))
     return {"left": left, "right": right, "disp": zl, "occ": occ, "disp_right": zr, "occ_right": occ_r}
+
+
+def _paint_window(left: np.ndarray, right: np.ndarray, idl: np.ndarray, idr: np.ndarray, zr: np.ndarray,
+                  la: _Layer, idx: int) -> None:
+    """Paint a layer's window content where the layer is the visible one, in place: the window's outline moves
+    with the surface (its matte is sampled at the surface's left position), its content with ``win.disp``."""
+    win = la.window
+    assert win is not None
+    h, w = idl.shape
+    rows = slice(la.y0, la.y0 + la.h)
+    lx1 = min(la.x0 + la.w, w)
+    if lx1 > la.x0:
+        sl = (rows, slice(la.x0, lx1))
+        a = win.alpha[:, : lx1 - la.x0] * (idl[sl] == idx)
+        t = win.tex[:, la.x0 - win.tx0: lx1 - win.tx0]
+        left[sl] += a[..., None] * (t - left[sl])
+    vis = idr[rows] == idx
+    if not vis.any():
+        return
+    xr = np.arange(w, dtype=np.float32)[None, :]
+    yy = np.broadcast_to(np.arange(la.h, dtype=np.float32)[:, None], vis.shape)
+    xl = np.where(vis, xr + zr[rows], -1e4).astype(np.float32)
+    a = cv2.remap(win.alpha, np.ascontiguousarray(xl - np.float32(la.x0)), np.ascontiguousarray(yy),
+                  cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0) * vis
+    u = np.ascontiguousarray(np.broadcast_to(xr + np.float32(win.disp - win.tx0), vis.shape), dtype=np.float32)
+    t = cv2.remap(win.tex, u, np.ascontiguousarray(yy), cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    right[rows] += a[..., None] * (t - right[rows])
 
 
 # ------------------------------------------------------------------------------------------ effects
