@@ -366,3 +366,30 @@ def test_road_options_validated() -> None:
         SynthConfig(p_ground=1.5).validate()
     with pytest.raises(OptionError, match="ground_max_gy"):
         SynthConfig(ground_max_gy=0.0).validate()
+
+
+def test_synth_preview_cli_renderer_options(tmp_path, capsys) -> None:
+    """`synth preview --set FIELD=VALUE` reaches the renderer; bad fields are one-line errors with exit 2."""
+    import json
+
+    from stereo_unc.cli.app import main
+
+    def run(args: list[str]) -> int:
+        with pytest.raises(SystemExit) as e:
+            main(args)
+            raise SystemExit(0)
+        return int(e.value.code or 0)
+
+    out = tmp_path / "roads.png"
+    js = tmp_path / "r.json"
+    rc = run(["synth", "preview", "-o", str(out), "--n", "2", "--height", "64", "--width", "128", "--max-disp",
+               "40", "--set", "p_ground=1.0", "--set", "p_window=0.5", "--json", str(js)])
+    assert rc == 0 and out.exists()
+    assert json.loads(js.read_text())["pairs"] == 2
+    for bad, msg in (("p_ground=2", "p_ground must be a probability"), ("nope=1", "unknown SynthConfig field"),
+                     ("p_ground", "FIELD=VALUE")):
+        capsys.readouterr()
+        rc = run(["synth", "preview", "-o", str(tmp_path / "x.png"), "--set", bad])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and msg in err and len(err.splitlines()) == 1
+        assert not (tmp_path / "x.png").exists()
