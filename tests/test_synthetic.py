@@ -393,3 +393,14 @@ def test_synth_preview_cli_renderer_options(tmp_path, capsys) -> None:
         err = capsys.readouterr().err.strip()
         assert rc == 2 and msg in err and len(err.splitlines()) == 1
         assert not (tmp_path / "x.png").exists()
+
+
+def test_road_and_window_scenes_render_at_any_size() -> None:
+    """Many seeds, small and odd sizes, everything on: GT stays finite and inside the range, views are uint8."""
+    for seed in range(25):
+        h, w = 24 + 7 * (seed % 5), 40 + 13 * (seed % 7)
+        cfg = SynthConfig(height=h, width=w, max_disp=float(8 + 5 * seed), p_ground=1.0, p_window=1.0)
+        s = render_pair(seed, cfg)
+        assert s["left"].shape == (h, w, 3) and s["left"].dtype == np.uint8
+        assert np.isfinite(s["disp"]).all()
+        assert s["disp"].min() >= 0.0 and s["disp"].max() <= cfg.max_disp + 1e-4

@@ -27,6 +27,14 @@ misalignment is the one place where the ground truth is no longer exact: the tru
 ``(x - d, y + dy(x))`` with ``|dy| <= vertical_misalign_max``; ``disp``/``occ`` ignore it on purpose (it
 mimics the rectification error of real rigs). Specular-like highlights are added per view at inconsistent
 positions (or in one view only); they carry no disparity.
+
+Road-like scenes (``p_ground``, off by default): a ground plane below a horizon row whose disparity grows down the
+image (up to ``ground_max_gy`` px per row, far steeper than ``max_slope`` allows elsewhere; dd/dx stays small),
+asphalt-like grain with lane markings, under a far background, with foreground objects standing on it (their
+disparity is the ground's at their bottom row). Windows (``p_window``, off by default): an inner region of a layer
+whose content in both views moves with another, constant disparity (seen through glass or reflected), while the
+ground truth stays the surface's, so matching there is wrong by construction and the right answer comes from the
+surrounding surface. With both off no random number is drawn for them: earlier seeds render the same scenes.
 """
 
 from __future__ import annotations
