@@ -45,6 +45,19 @@ def test_classical_prior_follows_the_config():
     assert np.array_equal(c.disparity, sgbm(left, right, 48).disparity)
 
 
+def test_pad_untrusted_keeps_band_values_but_not_their_validity():
+    left, right, _ = _shifted_pair()
+    padded = classical_prior(HybridConfig(sgbm_pad=True), left, right, 48)
+    untrusted = classical_prior(HybridConfig(sgbm_pad=True, pad_untrusted=True), left, right, 48)
+    nd = num_disparities(48)
+    assert np.array_equal(untrusted.disparity, padded.disparity)
+    assert padded.valid[:, :nd].mean() > 0.5 and not untrusted.valid[:, :nd].any()
+    assert np.array_equal(untrusted.valid[:, nd:], padded.valid[:, nd:])
+    # without padding the flag changes nothing
+    stock = classical_prior(HybridConfig(pad_untrusted=True), left, right, 48)
+    assert np.array_equal(stock.valid, sgbm(left, right, 48).valid)
+
+
 def test_row_fill_features_by_hand():
     d = torch.tensor([[[[1.0, 0, 0, 4, 0], [0, 0, 2, 0, 0], [0, 0, 0, 0, 0]]]])
     v = torch.tensor([[[[1.0, 0, 0, 1, 0], [0, 0, 1, 0, 0], [0, 0, 0, 0, 0]]]])

@@ -54,6 +54,10 @@ class HybridConfig:
     hole_residual: float = 0.0  # the same bound where the prior is not valid (0 = unbounded)
     # SGBM prior run on views padded on the left, so the leftmost numDisparities columns get matches too.
     sgbm_pad: bool = False
+    # With sgbm_pad: matches in the padded band (the leftmost numDisparities columns, where one view's window
+    # reaches into black padding and the left-right check has nothing to verify against) are kept as d0 but
+    # marked not valid, so the residual there is free and the hole-filling inputs ignore them.
+    pad_untrusted: bool = False
     # Hole-filling inputs: per pixel, the nearest valid prior value to the left and to the right along the row,
     # and the distances to them (4 extra input channels, appended last).
     fill_features: bool = False
@@ -260,10 +264,16 @@ def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 
 
 def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> SGBMResult:
-    """The SGBM prior of an SGBM-prior model for one uint8 RGB pair."""
-    from stereo_unc.inference.sgbm import sgbm
+    """The SGBM prior of an SGBM-prior model for one uint8 RGB pair (``cfg.pad_untrusted``: the padded band's
+    matches stay in ``disparity`` but are not ``valid``)."""
+    from stereo_unc.inference.sgbm import SGBMResult, num_disparities, sgbm
 
-    return sgbm(left, right, max_disp, pad_left=cfg.sgbm_pad)
+    res = sgbm(left, right, max_disp, pad_left=cfg.sgbm_pad)
+    if cfg.sgbm_pad and cfg.pad_untrusted:
+        valid = res.valid.copy()
+        valid[:, : num_disparities(max_disp)] = False
+        res = SGBMResult(raw=res.raw, valid=valid, disparity=res.disparity)
+    return res
 
 
 def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,
