@@ -20,14 +20,9 @@ def synth_config(sets: list[str] | None, **base: object) -> SynthConfig:
     """A validated :class:`SynthConfig` from keyword defaults and ``FIELD=VALUE`` overrides."""
     from stereo_unc.data.synthetic import SynthConfig
     from stereo_unc.errors import OptionError
-    from stereo_unc.training.config import parse_value
+    from stereo_unc.training.config import parse_assignments
 
-    fields: dict[str, object] = dict(base)
-    for item in sets or []:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            raise OptionError(f"--set expects FIELD=VALUE, got {item!r}")
-        fields[key.strip()] = parse_value(value.strip())
+    fields = {**base, **parse_assignments(sets)}
     try:
         cfg = SynthConfig.from_dict(fields)
     except TypeError as e:

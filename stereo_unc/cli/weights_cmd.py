@@ -101,15 +101,12 @@ def export_cmd(checkpoint: str = typer.Argument(..., help="Training checkpoint (
     from pathlib import Path
 
     from stereo_unc.errors import OutputExistsError
-    from stereo_unc.training.config import parse_value
+    from stereo_unc.training.config import parse_assignments
     from stereo_unc.weights import export_weights, load_weights
 
     if Path(out).exists() and not overwrite:
         raise OutputExistsError(f"{out} exists (use --overwrite to replace it)")
-    changes = {}
-    for item in set_:
-        k, _, v = item.partition("=")
-        changes[k.strip()] = parse_value(v.strip())
+    changes = parse_assignments(set_, "key=value")
     digest = export_weights(checkpoint, out, config_changes=changes)
     model = load_weights(out).model
     res = {"file": out, "sha256": digest, "size_bytes": Path(out).stat().st_size,

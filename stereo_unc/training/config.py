@@ -64,6 +64,18 @@ def parse_value(text: str) -> Any:
             return text
 
 
+def parse_assignments(items: list[str] | None, what: str = "FIELD=VALUE") -> dict[str, Any]:
+    """``["a=1", "b=x"]`` -> ``{"a": 1, "b": "x"}`` (values through :func:`parse_value`); an item without ``=``
+    or with an empty name raises OptionError."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise OptionError(f"--set expects {what}, got {item!r}")
+        out[key.strip()] = parse_value(value.strip())
+    return out
+
+
 def apply_override(cfg: dict[str, Any], item: str) -> None:
     """Apply ``section.key=value`` (dots nest) to ``cfg`` in place."""
     if "=" not in item:
