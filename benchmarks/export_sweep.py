@@ -37,6 +37,25 @@ BOUNDS = [(0.1, 0.1), (0.25, 0.25), (0.25, 1.0), (0.5, 0.5), (0.5, 2.0), (0.5, 0
 PIXEL_STEP = 17  # every 17th finite validation pixel for the calibration fit (about 50 k targets)
 
 
+def synthetic_sets(ck: dict) -> dict[str, list[dict[str, torch.Tensor]]]:
+    """The three fixed synthetic validation sets A / B / C (module docstring), with the SGBM prior of the
+    checkpoint's model config."""
+    tc = json.loads(ck["train_config"])
+
+    def val_set(*overrides: str) -> list[dict[str, torch.Tensor]]:
+        cfg = load_config("hybrid-sgbm", list(overrides))
+        cfg["model"] = {"name": ck["model_name"], "config": ck["model_config"]}  # the prior this model uses
+        return validation_batches(cfg, True)
+
+    d = tc["data"]
+    return {"A": val_set(f"data.height={d['height']}", f"data.width={d['width']}", f"data.max_disp={d['max_disp']}",
+                         f"data.val_size={d['val_size']}", f"data.val_seed={d['val_seed']}"),
+            "B": val_set("data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
+                         "data.max_disp=160"),
+            "C": val_set("data.val_size=8", "data.val_seed=777", "data.height=256", "data.width=768",
+                         "data.max_disp=192", "data.synth.p_ground=1.0", "data.synth.p_window=0.3")}
+
+
 def _stock_sgbm(b: dict[str, torch.Tensor], nd: int) -> np.ndarray:
     lu = (b["left"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     ru = (b["right"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
@@ -59,20 +78,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     ck = load_safely(args.checkpoint)
-    tc = json.loads(ck["train_config"])
-
-    def val_set(*overrides: str) -> list[dict[str, torch.Tensor]]:
-        cfg = load_config("hybrid-sgbm", list(overrides))
-        cfg["model"] = {"name": ck["model_name"], "config": ck["model_config"]}  # the prior this model uses
-        return validation_batches(cfg, True)
-
-    d = tc["data"]
-    sets = {"A": val_set(f"data.height={d['height']}", f"data.width={d['width']}", f"data.max_disp={d['max_disp']}",
-                         f"data.val_size={d['val_size']}", f"data.val_seed={d['val_seed']}"),
-            "B": val_set("data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
-                         "data.max_disp=160"),
-            "C": val_set("data.val_size=8", "data.val_seed=777", "data.height=256", "data.width=768",
-                         "data.max_disp=192", "data.synth.p_ground=1.0", "data.synth.p_window=0.3")}
+    sets = synthetic_sets(ck)
     stock = {}
     for key, vset in sets.items():
         e_s, e_p = [], []

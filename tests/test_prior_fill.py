@@ -4,7 +4,13 @@ import numpy as np
 import torch
 
 from stereo_unc.inference.sgbm import num_disparities, sgbm
-from stereo_unc.models.hybrid import HybridConfig, HybridStereo, classical_prior, row_fill_features
+from stereo_unc.models.hybrid import (
+    HybridConfig,
+    HybridStereo,
+    border_features,
+    classical_prior,
+    row_fill_features,
+)
 
 
 def _shifted_pair(h=64, w=200, d=9):
@@ -79,6 +85,25 @@ def test_fill_features_are_row_local():
     v = (torch.rand(1, 1, 12, 30, generator=g) > 0.4).float()
     full = row_fill_features(d, v)
     assert torch.equal(full[..., 3:7, :], row_fill_features(d[..., 3:7, :], v[..., 3:7, :]))
+
+
+def test_border_features_by_hand():
+    """tanh((x - d) / 16) for d0 and the nearest valid values: negative exactly where x - d < 0."""
+    d = torch.tensor([[[[9.0, 30, 2, 0, 5]]]])
+    v = torch.tensor([[[[0.0, 0, 1, 0, 1]]]])
+    f = torch.atanh(border_features(d, v)[0, :, 0]) * 16  # undo tanh(. / 16): x - d
+    x = torch.arange(5.0)
+    assert torch.allclose(f[0], x - d[0, 0, 0], atol=1e-4)
+    assert torch.allclose(f[1], x - torch.tensor([2.0, 2, 2, 2, 5]), atol=1e-4)  # left (none: the right one)
+    assert torch.allclose(f[2], x - torch.tensor([2.0, 2, 2, 5, 5]), atol=1e-4)
+    assert (f[0] < 0).tolist() == [True, True, False, False, True]
+
+
+def test_border_features_are_row_local():
+    g = torch.Generator().manual_seed(2)
+    d = torch.rand(1, 1, 10, 40, generator=g) * 30
+    v = (torch.rand(1, 1, 10, 40, generator=g) > 0.5).float()
+    assert torch.equal(border_features(d, v)[..., 2:6, :], border_features(d[..., 2:6, :], v[..., 2:6, :]))
 
 
 def test_init_from_widens_new_input_channels(tmp_path):

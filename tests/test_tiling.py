@@ -29,7 +29,9 @@ def test_rows_for_budget():
     assert rows_for_budget(100, 1000, cost, 100, overlap=20) is None
 
 
-@pytest.mark.parametrize("extra", [{}, {"sgbm_pad": True, "fill_features": True}], ids=["first", "fill"])
+@pytest.mark.parametrize("extra", [{}, {"sgbm_pad": True, "fill_features": True},
+                                   {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
+                                    "border_features": True}], ids=["first", "fill", "border"])
 def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path, extra):
     import torch
 

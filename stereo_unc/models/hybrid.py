@@ -61,6 +61,11 @@ class HybridConfig:
     # Hole-filling inputs: per pixel, the nearest valid prior value to the left and to the right along the row,
     # and the distances to them (4 extra input channels, appended last).
     fill_features: bool = False
+    # Image-border inputs: tanh((x - d) / 16) for d = d0 and the nearest valid prior values left and right: where
+    # it is negative, that disparity puts the match left of the right view's first column (no match exists
+    # there, so the answer must be extrapolated). A translation-equivariant CNN cannot tell this from the image
+    # (3 extra input channels, appended after the fill features).
+    border_features: bool = False
     # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
     # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
     calibration_scale: float = 1.0
@@ -148,7 +153,7 @@ class RefineUNet(nn.Module):
         full = max(8, w // 2)
         chans = [w * (2 * i if i else 1) for i in range(cfg.levels)]  # 1/2 .. 1/2^levels: 16, 32, 64, 96
         ncost = 2 * cfg.radius + 1
-        self.full = _conv(3 + 2 + ncost + (4 if cfg.fill_features else 0), full)
+        self.full = _conv(3 + 2 + ncost + (4 if cfg.fill_features else 0) + (3 if cfg.border_features else 0), full)
         self.to_half = nn.Sequential(_conv(full, chans[0], 2), _Res(chans[0]))
         self.down = nn.ModuleList([nn.Sequential(_conv(chans[i], chans[i + 1], 2), _Res(chans[i + 1]))
                                    for i in range(len(chans) - 1)])
@@ -225,6 +230,8 @@ class HybridStereo(nn.Module):
         parts = [(left - self.mean) / self.std, torch.log1p(d0.detach()) / 4.0, valid, cost]
         if self.cfg.fill_features:
             parts.append(row_fill_features(d0.detach(), valid))
+        if self.cfg.border_features:
+            parts.append(border_features(d0.detach(), valid))
         x = torch.cat(parts, 1)
         mult = 2**self.cfg.levels
         ph, pw = (-h) % mult, (-w) % mult
@@ -244,11 +251,10 @@ class HybridStereo(nn.Module):
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
 
-def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """[N,4,H,W] hole-filling inputs from the prior ``d0`` and its validity ([N,1,H,W]): log1p of the nearest
-    valid value on the left and on the right along the row (the other side's value where one side has none;
-    the pixel's own value where it is valid), and log1p of the distances to them (row width where none), all
-    divided by 4. Rows are independent, so full-width row bands (tiling) give the same features."""
+def _row_neighbours(d0: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Per pixel, along its row: the nearest valid prior value on the left and on the right (the other side's
+    value where one side has none; the pixel's own value where it is valid) and the distances to them (row
+    width where none). All [N,1,H,W]; rows are independent."""
     w = d0.shape[-1]
     ok = valid > 0.5
     x = torch.arange(w, device=d0.device).expand_as(d0)
@@ -260,7 +266,26 @@ def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     lv, rv = torch.where(has_l, lv, torch.where(has_r, rv, d0)), torch.where(has_r, rv, torch.where(has_l, lv, d0))
     dl = torch.where(has_l, x - li, torch.full_like(x, w)).to(d0.dtype)
     dr = torch.where(has_r, ri - x, torch.full_like(x, w)).to(d0.dtype)
+    return lv, rv, dl, dr
+
+
+def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """[N,4,H,W] hole-filling inputs from the prior ``d0`` and its validity ([N,1,H,W]): log1p of the nearest
+    valid values on the left and on the right along the row and log1p of the distances to them
+    (:func:`_row_neighbours`), all divided by 4. Rows are independent, so full-width row bands (tiling) give the
+    same features."""
+    lv, rv, dl, dr = _row_neighbours(d0, valid)
     return torch.cat([lv.clamp(min=0).log1p(), rv.clamp(min=0).log1p(), dl.log1p(), dr.log1p()], 1) / 4.0
+
+
+def border_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """[N,3,H,W] image-border inputs: ``tanh((x - d) / 16)`` for ``d`` = the prior ``d0`` and the nearest valid
+    prior values on the left and right (:func:`_row_neighbours`); ``x`` is the column. Negative where that
+    disparity would put the match left of the right view (``x - d < 0``). Depends on the absolute column, so
+    only full-width row bands tile exactly (as the predictor's tiles are)."""
+    lv, rv, _, _ = _row_neighbours(d0, valid)
+    x = torch.arange(d0.shape[-1], device=d0.device, dtype=d0.dtype).expand_as(d0)
+    return torch.tanh(torch.cat([x - d0, x - lv, x - rv], 1) / 16.0)
 
 
 def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> SGBMResult:
