@@ -2,8 +2,9 @@
 
     python benchmarks/export_sweep.py RUN_DIR/last.pt [--json OUT.json]
 
-1. Residual bounds: for each (trusted_residual, hole_residual) pair, EPE and bad-3 on the fixed synthetic
-   validation set of the checkpoint's own training config with the default renderer (set A), on a second
+1. Residual bounds: for each (trusted_residual, hole_residual) pair, EPE and bad-3 on a fixed synthetic
+   validation set with the default renderer (set A: 12 pairs, 192x384, disparities to 128, seed 12345: the
+   validation set of the first recipes' training config), on a second
    synthetic set (set B: 6 pairs, 256x512, seed 999) and on road-like scenes (set C: 8 pairs, 256x768, disparities
    to 192, every scene with a ground plane, windows on 30 % of the layers, seed 777), beside stock SGBM (the
    comparator) and the model's own prior. Score = mean over the sets of EPE / prior EPE + bad-3 / prior bad-3
@@ -40,16 +41,15 @@ PIXEL_STEP = 17  # every 17th finite validation pixel for the calibration fit (a
 def synthetic_sets(ck: dict) -> dict[str, list[dict[str, torch.Tensor]]]:
     """The three fixed synthetic validation sets A / B / C (module docstring), with the SGBM prior of the
     checkpoint's model config."""
-    tc = json.loads(ck["train_config"])
 
     def val_set(*overrides: str) -> list[dict[str, torch.Tensor]]:
         cfg = load_config("hybrid-sgbm", list(overrides))
         cfg["model"] = {"name": ck["model_name"], "config": ck["model_config"]}  # the prior this model uses
         return validation_batches(cfg, True)
 
-    d = tc["data"]
-    return {"A": val_set(f"data.height={d['height']}", f"data.width={d['width']}", f"data.max_disp={d['max_disp']}",
-                         f"data.val_size={d['val_size']}", f"data.val_seed={d['val_seed']}"),
+    # set A: the default renderer at the first recipes' training crop (the same pairs for every checkpoint)
+    return {"A": val_set("data.height=192", "data.width=384", "data.max_disp=128", "data.val_size=12",
+                         "data.val_seed=12345"),
             "B": val_set("data.val_size=6", "data.val_seed=999", "data.height=256", "data.width=512",
                          "data.max_disp=160"),
             "C": val_set("data.val_size=8", "data.val_seed=777", "data.height=256", "data.width=768",
