@@ -55,9 +55,11 @@ def _command() -> list[str]:
 
 def _start(batch: dict[str, Path], out: Path, *extra: str) -> subprocess.Popen[str]:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # a test run started in the background of a non-interactive shell inherits SIGINT ignored; the child must not
     return subprocess.Popen([*_command(), "predict", str(batch["L"]), str(batch["R"]), "-o", str(out),
                              "--weights", str(batch["ckpt"]), "--threads", "1", *extra],
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _sidecars(out: Path) -> int:
