@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from export_sweep import _run, _stock_sgbm, synthetic_sets
 
+from stereo_unc.evaluation.metrics import KITTI_ABS_THRESH, KITTI_REL_THRESH
 from stereo_unc.models.registry import create_model
 from stereo_unc.training.checkpoint import load_safely
 from stereo_unc.training.data import sgbm_range
@@ -34,7 +35,7 @@ def _scores(err: np.ndarray, gt: np.ndarray) -> dict[str, float]:
     if err.size == 0:
         return {"n": 0, "epe": float("nan"), "bad3": float("nan"), "d1": float("nan")}
     return {"n": int(err.size), "epe": float(err.mean()), "bad3": float((err > 3).mean() * 100),
-            "d1": float(((err > 3) & (err > 0.05 * gt)).mean() * 100)}
+            "d1": float(((err > KITTI_ABS_THRESH) & (err > KITTI_REL_THRESH * gt)).mean() * 100)}
 
 
 def breakdown(ck: dict, trusted: float, hole: float) -> dict[str, dict[str, dict[str, dict[str, float]]]]:

@@ -228,10 +228,12 @@ class HybridStereo(nn.Module):
         bl, br = bits.chunk(2, 0)
         cost = local_cost(bl, br, d0.detach(), self.offsets)
         parts = [(left - self.mean) / self.std, torch.log1p(d0.detach()) / 4.0, valid, cost]
-        if self.cfg.fill_features:
-            parts.append(row_fill_features(d0.detach(), valid))
-        if self.cfg.border_features:
-            parts.append(border_features(d0.detach(), valid))
+        if self.cfg.fill_features or self.cfg.border_features:
+            nb = _row_neighbours(d0.detach(), valid)  # shared by both input groups: one pass along the rows
+            if self.cfg.fill_features:
+                parts.append(_fill_inputs(nb))
+            if self.cfg.border_features:
+                parts.append(_border_inputs(d0.detach(), nb))
         x = torch.cat(parts, 1)
         mult = 2**self.cfg.levels
         ph, pw = (-h) % mult, (-w) % mult
@@ -274,7 +276,11 @@ def row_fill_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     valid values on the left and on the right along the row and log1p of the distances to them
     (:func:`_row_neighbours`), all divided by 4. Rows are independent, so full-width row bands (tiling) give the
     same features."""
-    lv, rv, dl, dr = _row_neighbours(d0, valid)
+    return _fill_inputs(_row_neighbours(d0, valid))
+
+
+def _fill_inputs(nb: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    lv, rv, dl, dr = nb
     return torch.cat([lv.clamp(min=0).log1p(), rv.clamp(min=0).log1p(), dl.log1p(), dr.log1p()], 1) / 4.0
 
 
@@ -283,7 +289,11 @@ def border_features(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     prior values on the left and right (:func:`_row_neighbours`); ``x`` is the column. Negative where that
     disparity would put the match left of the right view (``x - d < 0``). Depends on the absolute column, so
     only full-width row bands tile exactly (as the predictor's tiles are)."""
-    lv, rv, _, _ = _row_neighbours(d0, valid)
+    return _border_inputs(d0, _row_neighbours(d0, valid))
+
+
+def _border_inputs(d0: torch.Tensor, nb: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    lv, rv = nb[0], nb[1]
     x = torch.arange(d0.shape[-1], device=d0.device, dtype=d0.dtype).expand_as(d0)
     return torch.tanh(torch.cat([x - d0, x - lv, x - rv], 1) / 16.0)
 
