@@ -8,7 +8,8 @@
    synthetic set (set B: 6 pairs, 256x512, seed 999) and on road-like scenes (set C: 8 pairs, 256x768, disparities
    to 192, every scene with a ground plane, windows on 30 % of the layers, seed 777), beside stock SGBM (the
    comparator) and the model's own prior. Score = mean over the sets of EPE / prior EPE + bad-3 / prior bad-3
-   (the prior alone scores 2); the pair with the lowest score is chosen. The same score, at each checkpoint's
+   (the prior alone scores 2); the pair with the lowest score is chosen. The trusted bound is always finite
+   (see BOUNDS). The same score, at each checkpoint's
    chosen bounds, decides between checkpoints.
 2. Calibration: with the chosen bounds, the scale of the predictive distribution is fitted on set A
    (stereo_unc.calibration.fit_scale); coverage at 68 / 95 % before and after, on every set.
@@ -33,8 +34,12 @@ from stereo_unc.training.checkpoint import load_safely
 from stereo_unc.training.config import load_config
 from stereo_unc.training.data import sgbm_range, validation_batches
 
+# (trusted, hole) residual bounds in px; 0 = unbounded. The trusted bound is never free: a free trusted residual
+# lets the network overrule verified SGBM matches, and the one time the score chose it (border run continued to
+# step 3000, 1.8740 at free/free) the checkpoint did worse on real pairs than the one it displaced; rule changed
+# (session 5) before any further real-pair evaluation, and disclosed as decided after seeing that evaluation.
 BOUNDS = [(0.1, 0.1), (0.25, 0.25), (0.25, 1.0), (0.5, 0.5), (0.5, 2.0), (0.5, 0.0), (1.0, 4.0), (1.5, 0.0),
-          (0.25, 0.0), (0.0, 0.0)]  # (trusted, hole) residual bounds in px; 0 = unbounded
+          (0.25, 0.0), (3.0, 0.0)]
 PIXEL_STEP = 17  # every 17th finite validation pixel for the calibration fit (about 50 k targets)
 
 

@@ -16,6 +16,19 @@ def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor)
     return (per * valid).sum() / valid.sum().clamp(min=1)
 
 
+def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scale: float) -> torch.Tensor:
+    """Mean Geman-McClure penalty e^2 / (e^2 + c^2) of the disparity error e over ``valid`` (c = ``scale`` px).
+
+    Redescending: its gradient peaks at |e| = c / sqrt(3) and vanishes for |e| >> c, so, unlike L1 (median-seeking),
+    it rewards putting the estimate within a few pixels of the most likely value, which is what bad-k and KITTI's D1
+    count, instead of between two competing matches. Not in the paper (an auxiliary disparity term, weight
+    ``loss.w_robust``, default 0)."""
+    e = torch.where(valid, pred - torch.where(valid, gt, torch.zeros_like(gt)), torch.zeros_like(pred))
+    e2 = e * e
+    per = e2 / (e2 + float(scale) ** 2)
+    return (per * valid).sum() / valid.sum().clamp(min=1)
+
+
 def pixel_subset(valid: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
     """A deterministic random subset (``fraction`` of pixels) of ``valid``, so the MoG-EL loss is cheaper."""
     if fraction >= 1.0:
@@ -55,15 +68,19 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     """All loss terms and their weighted ``total``.
 
     ``batch`` holds ``disp`` [N,H,W] (GT, +inf or NaN unknown) and ``occ`` [N,H,W] (bool). Terms:
-    ``l1`` smooth-L1 of the final disparity; ``prior`` smooth-L1 of a learned initial disparity (cost-volume
-    models); ``mog``: the paper's L_u = NLL + lam * regulariser on a random pixel subset; STTR adds ``l1_raw``
-    (low-resolution disparity) and ``occ`` (BCE of the occlusion probability).
+    ``l1`` smooth-L1 of the final disparity; ``robust`` (when ``w_robust`` > 0) :func:`robust_error` of it;
+    ``prior`` smooth-L1 of a learned initial disparity (cost-volume models); ``mog``: the paper's
+    L_u = NLL + lam * regulariser on a random pixel subset; STTR adds ``l1_raw`` (low-resolution disparity)
+    and ``occ`` (BCE of the occlusion probability).
     """
     gt = batch["disp"]
     valid = torch.isfinite(gt) & (gt >= 0)
     terms: dict[str, torch.Tensor] = {}
     terms["l1"] = _masked_smooth_l1(out["disp"], gt, valid)
     total = cfg["w_l1"] * terms["l1"]
+    if cfg.get("w_robust", 0.0):
+        terms["robust"] = robust_error(out["disp"], gt, valid, cfg["robust_scale"])
+        total = total + cfg["w_robust"] * terms["robust"]
     if "prior" in out and out["prior"].requires_grad:
         terms["prior"] = _masked_smooth_l1(out["prior"], gt, valid)
         total = total + cfg["w_prior"] * terms["prior"]
