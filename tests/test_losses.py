@@ -34,3 +34,22 @@ def test_compute_losses_adds_robust_only_when_weighted():
     r = 1 / (1 + 1.5 ** 2)
     assert on["robust"].item() == pytest.approx(r, rel=1e-6)
     assert on["total"].item() == pytest.approx(off["total"].item() + 2.0 * r, rel=1e-6)
+
+
+def test_out_of_view_weight_marks_matches_left_of_the_right_view():
+    from stereo_unc.training.losses import out_of_view_weight
+
+    gt = torch.tensor([[[3.0, 3.0, 1.0, float("inf"), 2.0]]])  # x = 0..4
+    valid = torch.isfinite(gt)
+    w = out_of_view_weight(gt, valid, 4.0)
+    # x - d: -3, -2, 1, (unknown), 2
+    assert w.tolist() == [[[5.0, 5.0, 1.0, 0.0, 1.0]]]
+
+
+def test_out_of_view_weight_changes_the_l1_term():
+    gt = torch.tensor([[[3.0, 1.0, 1.0, 1.0]]])  # only x = 0 is out of view
+    out = {"disp": torch.tensor([[[7.0, 1.0, 1.0, 1.0]]])}  # error 4 there, 0 elsewhere
+    base = load_config("hybrid-sgbm")["loss"]
+    plain = compute_losses(out, {"disp": gt}, base, None, 0)["l1"].item()
+    heavy = compute_losses(out, {"disp": gt}, dict(base, w_out_of_view=4.0), None, 0)["l1"].item()
+    assert plain == pytest.approx(3.5 / 4) and heavy == pytest.approx(5 * 3.5 / 8)

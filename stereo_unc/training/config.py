@@ -28,7 +28,7 @@ DEFAULTS: dict[str, Any] = {
         "synth": {},  # SynthConfig overrides
     },
     "loss": {"lam": 0.05, "w_mog": 1.0, "w_l1": 1.0, "w_prior": 0.5, "pixel_fraction": 0.25,
-             "w_robust": 0.0, "robust_scale": 1.5,
+             "w_robust": 0.0, "robust_scale": 1.5, "w_out_of_view": 0.0,
              "w_sttr_rr": 1.0, "w_sttr_l1_raw": 1.0, "w_sttr_occ": 1.0},
     "optim": {"lr": 1e-3, "weight_decay": 1e-4, "betas": [0.9, 0.999], "grad_clip": 1.0, "batch": 2,
               "warmup": 100, "total_steps": 20000, "min_lr_ratio": 0.05},

@@ -10,14 +10,27 @@ import torch.nn.functional as F
 from stereo_unc import mogel
 
 
-def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+                      weight: torch.Tensor | None = None) -> torch.Tensor:
     gt = torch.where(valid, gt, torch.zeros_like(gt))
     per = F.smooth_l1_loss(pred, gt, reduction="none")
-    return (per * valid).sum() / valid.sum().clamp(min=1)
+    w = valid.to(per.dtype) if weight is None else weight
+    return (per * w).sum() / w.sum().clamp(min=1)
 
 
-def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scale: float) -> torch.Tensor:
-    """Mean Geman-McClure penalty e^2 / (e^2 + c^2) of the disparity error e over ``valid`` (c = ``scale`` px).
+def out_of_view_weight(gt: torch.Tensor, valid: torch.Tensor, extra: float) -> torch.Tensor:
+    """Per-pixel loss weights: 0 where GT is unknown, 1 + ``extra`` where the true match falls left of the right
+    view (x - d < 0: nothing to match, the disparity must be extrapolated from the row), 1 elsewhere.
+    ``gt`` [N,H,W] in pixels; x is the column index."""
+    x = torch.arange(gt.shape[-1], device=gt.device, dtype=gt.dtype)
+    oov = valid & (x - torch.where(valid, gt, torch.zeros_like(gt)) < 0)
+    return valid.to(gt.dtype) + float(extra) * oov.to(gt.dtype)
+
+
+def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scale: float,
+                 weight: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean Geman-McClure penalty e^2 / (e^2 + c^2) of the disparity error e over ``valid`` (c = ``scale`` px),
+    optionally weighted per pixel (``weight``, e.g. :func:`out_of_view_weight`).
 
     Redescending: its gradient peaks at |e| = c / sqrt(3) and vanishes for |e| >> c, so, unlike L1 (median-seeking),
     it rewards putting the estimate within a few pixels of the most likely value, which is what bad-k and KITTI's D1
@@ -26,7 +39,8 @@ def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scal
     e = torch.where(valid, pred - torch.where(valid, gt, torch.zeros_like(gt)), torch.zeros_like(pred))
     e2 = e * e
     per = e2 / (e2 + float(scale) ** 2)
-    return (per * valid).sum() / valid.sum().clamp(min=1)
+    w = valid.to(per.dtype) if weight is None else weight
+    return (per * w).sum() / w.sum().clamp(min=1)
 
 
 def pixel_subset(valid: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
@@ -69,6 +83,7 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
 
     ``batch`` holds ``disp`` [N,H,W] (GT, +inf or NaN unknown) and ``occ`` [N,H,W] (bool). Terms:
     ``l1`` smooth-L1 of the final disparity; ``robust`` (when ``w_robust`` > 0) :func:`robust_error` of it;
+    both weighted by :func:`out_of_view_weight` when ``w_out_of_view`` > 0;
     ``prior`` smooth-L1 of a learned initial disparity (cost-volume models); ``mog``: the paper's
     L_u = NLL + lam * regulariser on a random pixel subset; STTR adds ``l1_raw`` (low-resolution disparity)
     and ``occ`` (BCE of the occlusion probability).
@@ -76,10 +91,11 @@ def compute_losses(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
     gt = batch["disp"]
     valid = torch.isfinite(gt) & (gt >= 0)
     terms: dict[str, torch.Tensor] = {}
-    terms["l1"] = _masked_smooth_l1(out["disp"], gt, valid)
+    weight = out_of_view_weight(gt, valid, cfg["w_out_of_view"]) if cfg.get("w_out_of_view", 0.0) else None
+    terms["l1"] = _masked_smooth_l1(out["disp"], gt, valid, weight)
     total = cfg["w_l1"] * terms["l1"]
     if cfg.get("w_robust", 0.0):
-        terms["robust"] = robust_error(out["disp"], gt, valid, cfg["robust_scale"])
+        terms["robust"] = robust_error(out["disp"], gt, valid, cfg["robust_scale"], weight)
         total = total + cfg["w_robust"] * terms["robust"]
     if "prior" in out and out["prior"].requires_grad:
         terms["prior"] = _masked_smooth_l1(out["prior"], gt, valid)
