@@ -30,3 +30,16 @@ def test_readme_python_example_runs():
     exec(compile(code, "README.md", "exec"), ns)  # noqa: S102 - our own README
     res = ns["res"]
     assert res.disparity.shape == (500, 741) and np.isfinite(res.epistemic).all()
+
+
+def test_weights_list_prints_every_name_in_full_at_80_columns():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, COLUMNS="80", TERM="dumb")
+    out = subprocess.run([sys.executable, "-m", "stereo_unc", "weights", "list"], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    for name in records():
+        assert f" {name} " in out.stdout, name  # a whole cell, not elided with '…' or folded

@@ -32,14 +32,15 @@ def list_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) -> N
         if json_path == "-":
             return
     t = Table(title="weights")
-    for c in ("name", "kind", "architecture", "params", "size", "default"):
-        t.add_column(c)
-    for r in recs.values():
-        t.add_row(r.name, r.kind, r.architecture or "-", str(r.data.get("params", "-")),
+    t.add_column("name", no_wrap=True, overflow="fold")  # names are what users type: never elide them
+    for c in ("architecture", "params", "size", "default"):
+        t.add_column(c, no_wrap=True)
+    for r in recs.values():  # classical records have no architecture: say what they are instead
+        t.add_row(r.name, r.architecture or r.kind, str(r.data.get("params", "-")),
                   f"{r.size_bytes / 1e6:.2f} MB" if r.size_bytes else "-", "yes" if r.default else "")
     console.print(t)
     a = Table(title="architectures (untrained; --weights takes a name above or a checkpoint)")
-    a.add_column("name")
+    a.add_column("name", no_wrap=True)
     a.add_column("family")
     a.add_column("description")
     for x in archs:
