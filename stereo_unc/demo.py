@@ -8,6 +8,13 @@ from pathlib import Path
 
 def main(argv: list[str] | None = None) -> None:
     args = sys.argv[1:] if argv is None else argv
+    if args and args[0] in ("-h", "--help"):
+        print("usage: python -m stereo_unc.demo [OUT] [stereo-unc predict options...]\n" + (__doc__ or ""))
+        return
+    if args and args[0].startswith("-"):
+        print(f"stereo-unc demo: error: the first argument is the output folder, got the option {args[0]!r} "
+              "(predict options go after it)", file=sys.stderr)
+        raise SystemExit(2)
     out = Path(args[0] if args else "out")
     extra = args[1:]
     from stereo_unc.data.samples import motorcycle
