@@ -1,0 +1,71 @@
+"""How well a hybrid-sgbm checkpoint's uncertainty ranks its errors on the SYNTHETIC sets A / B / C of
+export_sweep (never real images).
+
+    python benchmarks/synthetic_uncertainty.py CKPT [CKPT ...] [--trusted 1.5] [--hole 0] [--json OUT.json]
+
+Per set: Spearman rank correlation of total and of aleatoric variance with |error|, and AUSE-EPE of the total
+variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+from export_sweep import _run, synthetic_sets
+
+from stereo_unc import mogel
+from stereo_unc.evaluation.uncertainty_metrics import ause, sparsification, spearman
+from stereo_unc.models import api
+from stereo_unc.models.registry import create_model
+from stereo_unc.training.checkpoint import load_safely
+
+
+def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = None) -> tuple[dict, dict]:
+    """Metrics of one checkpoint per synthetic set, and the sets (built on first use, reusable)."""
+    ck = load_safely(path)
+    sets = sets or synthetic_sets(ck)
+    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
+    m.load_state_dict(ck["state_dict"])
+    m.eval()
+    K = api.mog_k(m)
+    res = {}
+    for key, vset in sets.items():
+        err, tot, alea = [], [], []
+        for o, b in zip(_run(m, vset), vset, strict=True):
+            g = b["disp"][0].numpy()
+            ok = np.isfinite(g)
+            mo = mogel.moments(mogel.activate(o["mog_raw"], K))
+            err.append(np.abs(o["disp"][0].numpy() - g)[ok])
+            tot.append((mo.epistemic + mo.aleatoric)[0].numpy()[ok])
+            alea.append(mo.aleatoric[0].numpy()[ok])
+        e, u, a = map(np.concatenate, (err, tot, alea))
+        res[key] = {"spearman_total": spearman(u, e), "spearman_aleatoric": spearman(a, e),
+                    "ause_epe_total": ause(sparsification(e, u, 20, "epe"))}
+    return res, sets
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("checkpoints", nargs="+")
+    ap.add_argument("--trusted", type=float, default=1.5)
+    ap.add_argument("--hole", type=float, default=0.0)
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    sets, out = None, {}
+    for path in args.checkpoints:
+        res, sets = rank_metrics(path, args.trusted, args.hole, sets)
+        out[path] = res
+        print(path + ": " + " | ".join(
+            f"{k} Spearman total {r['spearman_total']:.3f} aleatoric {r['spearman_aleatoric']:.3f} "
+            f"AUSE-EPE {r['ause_epe_total']:.3f}" for k, r in res.items()), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
