@@ -10,10 +10,14 @@ import torch.nn.functional as F
 from stereo_unc import mogel
 
 
+def _known(gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """GT with unknown pixels (inf / NaN) set to 0, so arithmetic on it stays finite; mask with ``valid``."""
+    return torch.where(valid, gt, torch.zeros_like(gt))
+
+
 def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
                       weight: torch.Tensor | None = None) -> torch.Tensor:
-    gt = torch.where(valid, gt, torch.zeros_like(gt))
-    per = F.smooth_l1_loss(pred, gt, reduction="none")
+    per = F.smooth_l1_loss(pred, _known(gt, valid), reduction="none")
     w = valid.to(per.dtype) if weight is None else weight
     return (per * w).sum() / w.sum().clamp(min=1)
 
@@ -23,7 +27,7 @@ def out_of_view_weight(gt: torch.Tensor, valid: torch.Tensor, extra: float) -> t
     view (x - d < 0: nothing to match, the disparity must be extrapolated from the row), 1 elsewhere.
     ``gt`` [N,H,W] in pixels; x is the column index."""
     x = torch.arange(gt.shape[-1], device=gt.device, dtype=gt.dtype)
-    oov = valid & (x - torch.where(valid, gt, torch.zeros_like(gt)) < 0)
+    oov = valid & (x - _known(gt, valid) < 0)
     return valid.to(gt.dtype) + float(extra) * oov.to(gt.dtype)
 
 
@@ -36,7 +40,7 @@ def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scal
     it rewards putting the estimate within a few pixels of the most likely value, which is what bad-k and KITTI's D1
     count, instead of between two competing matches. Not in the paper (an auxiliary disparity term, weight
     ``loss.w_robust``, default 0)."""
-    e = torch.where(valid, pred - torch.where(valid, gt, torch.zeros_like(gt)), torch.zeros_like(pred))
+    e = torch.where(valid, pred - _known(gt, valid), torch.zeros_like(pred))
     e2 = e * e
     per = e2 / (e2 + float(scale) ** 2)
     w = valid.to(per.dtype) if weight is None else weight
