@@ -61,6 +61,13 @@ def synthetic_sets(ck: dict) -> dict[str, list[dict[str, torch.Tensor]]]:
                          "data.max_disp=192", "data.synth.p_ground=1.0", "data.synth.p_window=0.3")}
 
 
+def model_at(ck: dict, trusted: float, hole: float) -> torch.nn.Module:
+    """The checkpoint's model with residual bounds (trusted, hole) in px (0 = unbounded), in eval mode."""
+    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
+    m.load_state_dict(ck["state_dict"])
+    return m.eval()
+
+
 def _stock_sgbm(b: dict[str, torch.Tensor], nd: int) -> np.ndarray:
     lu = (b["left"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
     ru = (b["right"][0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
@@ -100,9 +107,7 @@ def main() -> None:
               f"{p.mean():.3f} bad3 {(p > 3).mean() * 100:.2f}", flush=True)
     rows = []
     for trusted, hole in BOUNDS:
-        m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
-        m.load_state_dict(ck["state_dict"])
-        m.eval()
+        m = model_at(ck, trusted, hole)
         row = {"trusted_residual": trusted, "hole_residual": hole}
         for key, vset in sets.items():
             e = np.concatenate([np.abs(o["disp"][0].numpy() - b["disp"][0].numpy())[np.isfinite(b["disp"][0].numpy())]
@@ -114,10 +119,7 @@ def main() -> None:
         per_set = " | ".join(f"{k} EPE {row[f'{k}_epe']:.3f} bad3 {row[f'{k}_bad3']:.2f}" for k in sets)
         print(f"trusted {trusted or 'free'} hole {hole or 'free'}: {per_set} | score {row['score']:.4f}", flush=True)
     best = min(rows, key=lambda r: r["score"])
-    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=best["trusted_residual"],
-                                            hole_residual=best["hole_residual"]))
-    m.load_state_dict(ck["state_dict"])
-    m.eval()
+    m = model_at(ck, best["trusted_residual"], best["hole_residual"])
     K = api.mog_k(m)
     pit_sets = {}
     for key, vset in sets.items():

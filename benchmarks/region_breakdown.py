@@ -21,10 +21,9 @@ import json
 
 import numpy as np
 import torch
-from export_sweep import _run, _stock_sgbm, synthetic_sets
+from export_sweep import _run, _stock_sgbm, model_at, synthetic_sets
 
 from stereo_unc.evaluation.metrics import KITTI_ABS_THRESH, KITTI_REL_THRESH
-from stereo_unc.models.registry import create_model
 from stereo_unc.training.checkpoint import load_safely
 from stereo_unc.training.data import sgbm_range
 
@@ -40,9 +39,7 @@ def _scores(err: np.ndarray, gt: np.ndarray) -> dict[str, float]:
 
 def breakdown(ck: dict, trusted: float, hole: float) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """``{set: {method: {region: {n, epe, bad3, d1}}}}`` for methods stock / prior / model."""
-    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
-    m.load_state_dict(ck["state_dict"])
-    m.eval()
+    m = model_at(ck, trusted, hole)
     result = {}
     for key, vset in synthetic_sets(ck).items():
         acc: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = {

@@ -14,12 +14,11 @@ import json
 
 import numpy as np
 import torch
-from export_sweep import _run, synthetic_sets
+from export_sweep import _run, model_at, synthetic_sets
 
 from stereo_unc import mogel
 from stereo_unc.evaluation.uncertainty_metrics import ause, sparsification, spearman
 from stereo_unc.models import api
-from stereo_unc.models.registry import create_model
 from stereo_unc.training.checkpoint import load_safely
 
 
@@ -27,9 +26,7 @@ def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = Non
     """Metrics of one checkpoint per synthetic set, and the sets (built on first use, reusable)."""
     ck = load_safely(path)
     sets = sets or synthetic_sets(ck)
-    m = create_model(ck["model_name"], dict(ck["model_config"], trusted_residual=trusted, hole_residual=hole))
-    m.load_state_dict(ck["state_dict"])
-    m.eval()
+    m = model_at(ck, trusted, hole)
     K = api.mog_k(m)
     res = {}
     for key, vset in sets.items():

@@ -15,11 +15,15 @@ def _known(gt: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(valid, gt, torch.zeros_like(gt))
 
 
-def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
-                      weight: torch.Tensor | None = None) -> torch.Tensor:
-    per = F.smooth_l1_loss(pred, _known(gt, valid), reduction="none")
+def _weighted_mean(per: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None) -> torch.Tensor:
+    """Mean of per-pixel ``per`` over ``valid``, or weighted by ``weight`` (which is 0 where GT is unknown)."""
     w = valid.to(per.dtype) if weight is None else weight
     return (per * w).sum() / w.sum().clamp(min=1)
+
+
+def _masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor,
+                      weight: torch.Tensor | None = None) -> torch.Tensor:
+    return _weighted_mean(F.smooth_l1_loss(pred, _known(gt, valid), reduction="none"), valid, weight)
 
 
 def out_of_view_weight(gt: torch.Tensor, valid: torch.Tensor, extra: float) -> torch.Tensor:
@@ -40,11 +44,8 @@ def robust_error(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, scal
     it rewards putting the estimate within a few pixels of the most likely value, which is what bad-k and KITTI's D1
     count, instead of between two competing matches. Not in the paper (an auxiliary disparity term, weight
     ``loss.w_robust``, default 0)."""
-    e = torch.where(valid, pred - _known(gt, valid), torch.zeros_like(pred))
-    e2 = e * e
-    per = e2 / (e2 + float(scale) ** 2)
-    w = valid.to(per.dtype) if weight is None else weight
-    return (per * w).sum() / w.sum().clamp(min=1)
+    e2 = (pred - _known(gt, valid)) ** 2
+    return _weighted_mean(e2 / (e2 + float(scale) ** 2), valid, weight)
 
 
 def pixel_subset(valid: torch.Tensor, fraction: float, seed: int) -> torch.Tensor:
