@@ -4,7 +4,10 @@ export_sweep (never real images).
     python benchmarks/synthetic_uncertainty.py CKPT [CKPT ...] [--trusted 1.5] [--hole 0] [--json OUT.json]
 
 Per set: Spearman rank correlation of total and of aleatoric variance with |error|, and AUSE-EPE of the total
-variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds.
+variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds; and the same Spearman on
+the pixels whose prior is trusted and visible ("tv": SGBM valid, not occluded). Over all pixels the ranking is
+dominated by separating gross errors (holes, the image border) from the rest; the tv subset is the regime of
+real pairs with dense, mostly small errors (KITTI: EPE about 1 px), where ranking fine errors is what counts.
 """
 
 from __future__ import annotations
@@ -30,17 +33,22 @@ def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = Non
     K = api.mog_k(m)
     res = {}
     for key, vset in sets.items():
-        err, tot, alea = [], [], []
+        err, tot, alea, tv = [], [], [], []
         for o, b in zip(_run(m, vset), vset, strict=True):
             g = b["disp"][0].numpy()
             ok = np.isfinite(g)
             mo = mogel.moments(mogel.activate(o["mog_raw"], K))
             err.append(np.abs(o["disp"][0].numpy() - g)[ok])
-            tot.append((mo.epistemic + mo.aleatoric)[0].numpy()[ok])
+            tot.append(mo.total[0].numpy()[ok])
             alea.append(mo.aleatoric[0].numpy()[ok])
-        e, u, a = map(np.concatenate, (err, tot, alea))
+            trusted = b["prior_valid"].reshape(g.shape).numpy() > 0.5
+            visible = ~b["occ"][0].numpy() if "occ" in b else np.ones_like(ok)
+            tv.append((trusted & visible)[ok])
+        e, u, a, t = map(np.concatenate, (err, tot, alea, tv))
         res[key] = {"spearman_total": spearman(u, e), "spearman_aleatoric": spearman(a, e),
-                    "ause_epe_total": ause(sparsification(e, u, 20, "epe"))}
+                    "ause_epe_total": ause(sparsification(e, u, 20, "epe")),
+                    "tv_fraction": float(t.mean()), "tv_epe": float(e[t].mean()),
+                    "tv_spearman_total": spearman(u[t], e[t]), "tv_spearman_aleatoric": spearman(a[t], e[t])}
     return res, sets
 
 
@@ -58,7 +66,8 @@ def main() -> None:
         out[path] = res
         print(path + ": " + " | ".join(
             f"{k} Spearman total {r['spearman_total']:.3f} aleatoric {r['spearman_aleatoric']:.3f} "
-            f"AUSE-EPE {r['ause_epe_total']:.3f}" for k, r in res.items()), flush=True)
+            f"AUSE-EPE {r['ause_epe_total']:.3f} tv Spearman total {r['tv_spearman_total']:.3f} "
+            f"aleatoric {r['tv_spearman_aleatoric']:.3f}" for k, r in res.items()), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

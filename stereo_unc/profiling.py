@@ -308,7 +308,8 @@ def strip_heads(predictor: Any) -> None:
     """Remove the MoG-EL heads from a loaded predictor's model in place (the baseline of --compare-mog).
 
     STTR: ``mog_head = None`` (plain STTR, the transformer then keeps no features). Hybrid: the MoG head is
-    replaced by :class:`_NoMoGHead` (the upsampling of its one zero channel is the only cost left).
+    replaced by :class:`_NoMoGHead` and any full-resolution
+    uncertainty branch removed (the upsampling of its one zero channel is the only cost left).
     """
     model = predictor.model
     if model is None:
@@ -317,6 +318,7 @@ def strip_heads(predictor: Any) -> None:
         model.mog_head = None
     else:
         model.refine.mog_head = _NoMoGHead()
+        model.head = None  # the full-resolution uncertainty branch (HybridConfig.head_full), if any
     predictor.K = None
 
 

@@ -66,6 +66,12 @@ class HybridConfig:
     # there, so the answer must be extrapolated). A translation-equivariant CNN cannot tell this from the image
     # (3 extra input channels, appended after the fill features).
     border_features: bool = False
+    # Full-resolution uncertainty branch: a small CNN reads the refinement's inputs, its full-resolution
+    # features, the census cost around the FINAL disparity gamma (offsets -radius..radius) and the size of the
+    # residual, and adds to the MoG-EL parameters of the 1/2-resolution head (last layer zero-initialised, so
+    # a model widened by --init-from starts where its source was). Hand-crafted matching evidence at the
+    # answer itself is the same on any image domain; the half-resolution head only sees learned features.
+    head_full: bool = False
     # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
     # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
     calibration_scale: float = 1.0
@@ -153,7 +159,9 @@ class RefineUNet(nn.Module):
         full = max(8, w // 2)
         chans = [w * (2 * i if i else 1) for i in range(cfg.levels)]  # 1/2 .. 1/2^levels: 16, 32, 64, 96
         ncost = 2 * cfg.radius + 1
-        self.full = _conv(3 + 2 + ncost + (4 if cfg.fill_features else 0) + (3 if cfg.border_features else 0), full)
+        self.in_channels = 3 + 2 + ncost + (4 if cfg.fill_features else 0) + (3 if cfg.border_features else 0)
+        self.full_channels = full
+        self.full = _conv(self.in_channels, full)
         self.to_half = nn.Sequential(_conv(full, chans[0], 2), _Res(chans[0]))
         self.down = nn.ModuleList([nn.Sequential(_conv(chans[i], chans[i + 1], 2), _Res(chans[i + 1]))
                                    for i in range(len(chans) - 1)])
@@ -165,7 +173,8 @@ class RefineUNet(nn.Module):
         nn.init.zeros_(self.res_head.bias)
         self.mog_head = nn.Sequential(_conv(chans[0], chans[0]), nn.Conv2d(chans[0], 4 * cfg.K, 1))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Residual [N,1,H,W], MoG-EL raw parameters [N,4K,H,W] and the full-resolution features f0."""
         f0 = self.full(x)
         feats = [self.to_half(f0)]
         for d in self.down:
@@ -178,7 +187,20 @@ class RefineUNet(nn.Module):
         mog = F.interpolate(self.mog_head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
         yf = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
         res = self.res_head(self.fuse(torch.cat([yf, f0], 1)))
-        return res, mog
+        return res, mog, f0
+
+
+class FullResHead(nn.Module):
+    """``HybridConfig.head_full``: additive full-resolution correction of the MoG-EL raw parameters."""
+
+    def __init__(self, cin: int, K: int, width: int = 16) -> None:  # noqa: N803
+        super().__init__()
+        self.net = nn.Sequential(_conv(cin, width), _conv(width, width), nn.Conv2d(width, 4 * K, 1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
 
 
 class HybridStereo(nn.Module):
@@ -196,6 +218,9 @@ class HybridStereo(nn.Module):
         self.cfg = cfg
         self.coarse = CoarseMatcher(cfg) if cfg.prior != "sgbm" else None
         self.refine = RefineUNet(cfg)
+        ncost = 2 * cfg.radius + 1
+        self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
+                     if cfg.head_full else None)
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), False)
@@ -239,7 +264,7 @@ class HybridStereo(nn.Module):
         ph, pw = (-h) % mult, (-w) % mult
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
-        res, mog = self.refine(x)
+        res, mog, f0 = self.refine(x)
         res, mog = res[..., :h, :w], mog[..., :h, :w]
         delta = self.cfg.residual_scale * res
         bound = self.cfg.trusted_residual
@@ -249,6 +274,11 @@ class HybridStereo(nn.Module):
             b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
             delta = torch.where(valid > 0.5, b_t, b_h)
         gamma = (d0 + delta).clamp(min=0.0)
+        if self.head is not None:
+            g = gamma.detach()
+            cost_g = local_cost(bl, br, g, self.offsets)
+            hin = torch.cat([x[..., :h, :w], f0[..., :h, :w], cost_g, torch.tanh((g - d0.detach()) / 4.0)], 1)
+            mog = mog + self.head(hin)
         raw = torch.cat([gamma, mog], 1).permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
