@@ -15,6 +15,7 @@ import json
 import os
 import re
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -300,8 +301,9 @@ def load_weights(spec: str) -> LoadedWeights:
     return LoadedWeights(model.eval(), rec.name, digest, rec.name, {"format": "record"})
 
 
-def load_state_into(model: nn.Module, spec: str) -> None:
-    """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree.
+def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> None:
+    """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree, except
+    names starting with a prefix in ``skip`` (``init.reset``: those keep the model's fresh initialisation).
 
     A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
     ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
@@ -310,8 +312,12 @@ def load_state_into(model: nn.Module, spec: str) -> None:
     if src is None:
         raise WeightsError(f"{spec}: classical weights have no parameters to initialise from")
     own = model.state_dict()
-    taken = {k: v for k, v in src.state_dict().items() if k in own and own[k].shape == v.shape}
-    for k, v in src.state_dict().items():
+    for prefix in skip:
+        if not any(k.startswith(prefix) for k in src.state_dict()):
+            raise WeightsError(f"init.reset {prefix!r} matches no parameter of {spec}")
+    theirs = {k: v for k, v in src.state_dict().items() if not k.startswith(tuple(skip))}
+    taken = {k: v for k, v in theirs.items() if k in own and own[k].shape == v.shape}
+    for k, v in theirs.items():
         o = own.get(k)
         if (o is not None and k not in taken and o.ndim == 4 and v.ndim == 4 and o.shape[0] == v.shape[0]
                 and o.shape[2:] == v.shape[2:] and o.shape[1] > v.shape[1]):

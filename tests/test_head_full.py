@@ -65,3 +65,25 @@ def test_recipe_freeze_list_trains_uncertainty_only():
     after = m(*x)
     assert torch.equal(before["disp"], after["disp"])
     assert not torch.allclose(before["mog_raw"][..., 1:], after["mog_raw"][..., 1:])
+
+
+def test_init_reset_keeps_fresh_initialisation(tmp_path):
+    import pytest
+
+    from stereo_unc.errors import WeightsError
+    from stereo_unc.training.checkpoint import FORMAT, save_atomic
+    from stereo_unc.weights import load_state_into
+
+    torch.manual_seed(0)
+    src = HybridStereo(HybridConfig(**CFG))
+    save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": src.cfg.to_dict(),
+                 "state_dict": src.state_dict()}, tmp_path / "src.pt")
+    torch.manual_seed(5)
+    dst = HybridStereo(HybridConfig(**CFG))
+    fresh = dst.refine.mog_head[1].weight.detach().clone()
+    load_state_into(dst, str(tmp_path / "src.pt"), ["refine.mog_head.1"])
+    assert torch.equal(dst.refine.mog_head[1].weight, fresh)
+    assert not torch.equal(fresh, src.refine.mog_head[1].weight)
+    assert torch.equal(dst.refine.mog_head[0][0].weight, src.refine.mog_head[0][0].weight)
+    with pytest.raises(WeightsError, match="matches no parameter"):
+        load_state_into(dst, str(tmp_path / "src.pt"), ["refine.nothing"])
