@@ -2,6 +2,7 @@
 export_sweep (never real images).
 
     python benchmarks/synthetic_uncertainty.py CKPT [CKPT ...] [--trusted 1.5] [--hole 0] [--json OUT.json]
+    python benchmarks/synthetic_uncertainty.py CKPT_A CKPT_B --cross
 
 Per set: Spearman rank correlation of total and of aleatoric variance with |error|, and AUSE-EPE of the total
 variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds; and the same Spearman on
@@ -25,31 +26,55 @@ from stereo_unc.models import api
 from stereo_unc.training.checkpoint import load_safely
 
 
+def pixel_arrays(m: torch.nn.Module, vset: list[dict]) -> dict[str, np.ndarray]:
+    """Per pixel with finite GT over one synthetic set: |error|, total and aleatoric variance, and the tv mask
+    (prior trusted and pixel visible), each concatenated over the set's pairs."""
+    K = api.mog_k(m)
+    parts: dict[str, list[np.ndarray]] = {"err": [], "total": [], "aleatoric": [], "tv": []}
+    for o, b in zip(_run(m, vset), vset, strict=True):
+        g = b["disp"][0].numpy()
+        ok = np.isfinite(g)
+        mo = mogel.moments(mogel.activate(o["mog_raw"], K))
+        trusted = b["prior_valid"].reshape(g.shape).numpy() > 0.5
+        visible = ~b["occ"][0].numpy() if "occ" in b else np.ones_like(ok)
+        parts["err"].append(np.abs(o["disp"][0].numpy() - g)[ok])
+        parts["total"].append(mo.total[0].numpy()[ok])
+        parts["aleatoric"].append(mo.aleatoric[0].numpy()[ok])
+        parts["tv"].append((trusted & visible)[ok])
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
 def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = None) -> tuple[dict, dict]:
     """Metrics of one checkpoint per synthetic set, and the sets (built on first use, reusable)."""
     ck = load_safely(path)
     sets = sets or synthetic_sets(ck)
     m = model_at(ck, trusted, hole)
-    K = api.mog_k(m)
     res = {}
     for key, vset in sets.items():
-        err, tot, alea, tv = [], [], [], []
-        for o, b in zip(_run(m, vset), vset, strict=True):
-            g = b["disp"][0].numpy()
-            ok = np.isfinite(g)
-            mo = mogel.moments(mogel.activate(o["mog_raw"], K))
-            err.append(np.abs(o["disp"][0].numpy() - g)[ok])
-            tot.append(mo.total[0].numpy()[ok])
-            alea.append(mo.aleatoric[0].numpy()[ok])
-            trusted = b["prior_valid"].reshape(g.shape).numpy() > 0.5
-            visible = ~b["occ"][0].numpy() if "occ" in b else np.ones_like(ok)
-            tv.append((trusted & visible)[ok])
-        e, u, a, t = map(np.concatenate, (err, tot, alea, tv))
+        px = pixel_arrays(m, vset)
+        e, u, a, t = px["err"], px["total"], px["aleatoric"], px["tv"]
         res[key] = {"spearman_total": spearman(u, e), "spearman_aleatoric": spearman(a, e),
                     "ause_epe_total": ause(sparsification(e, u, 20, "epe")),
                     "tv_fraction": float(t.mean()), "tv_epe": float(e[t].mean()),
                     "tv_spearman_total": spearman(u[t], e[t]), "tv_spearman_aleatoric": spearman(a[t], e[t])}
     return res, sets
+
+
+def cross_ranking(paths: list[str], trusted: float, hole: float) -> dict[str, dict[str, float]]:
+    """Per set, Spearman on tv pixels of checkpoint a's total variance against checkpoint b's |error|, for every
+    ordered pair (a, b): separates "its uncertainty ranks worse" (row a low for every b) from "its errors are
+    harder to rank" (column b low for every a). Pixels where any model's pair lacks GT are the same for all."""
+    cks = [load_safely(p) for p in paths]
+    sets = synthetic_sets(cks[0])
+    models = [model_at(c, trusted, hole) for c in cks]
+    out: dict[str, dict[str, float]] = {}
+    for key, vset in sets.items():
+        px = [pixel_arrays(m, vset) for m in models]
+        t = px[0]["tv"]
+        out[key] = {f"u{i}-e{j}": spearman(px[i]["total"][t], px[j]["err"][t])
+                    for i in range(len(px)) for j in range(len(px))}
+        out[key].update({f"tv_bad1_{j}": float(100 * (px[j]["err"][t] > 1).mean()) for j in range(len(px))})
+    return out
 
 
 def main() -> None:
@@ -58,8 +83,20 @@ def main() -> None:
     ap.add_argument("--trusted", type=float, default=1.5)
     ap.add_argument("--hole", type=float, default=0.0)
     ap.add_argument("--json", default="")
+    ap.add_argument("--cross", action="store_true", help="tv Spearman of each checkpoint's uncertainty against "
+                    "each checkpoint's errors (cross_ranking) instead of the per-checkpoint metrics")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.cross:
+        cross = cross_ranking(args.checkpoints, args.trusted, args.hole)
+        for i, p in enumerate(args.checkpoints):
+            print(f"{i}: {p}")
+        for key, r in cross.items():
+            print(key + ": " + " ".join(f"{k} {v:.3f}" for k, v in r.items()), flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(cross, f, indent=1)
+        return
     sets, out = None, {}
     for path in args.checkpoints:
         res, sets = rank_metrics(path, args.trusted, args.hole, sets)
