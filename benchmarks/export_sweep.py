@@ -10,7 +10,8 @@
    comparator) and the model's own prior. Score = mean over the sets of EPE / prior EPE + bad-3 / prior bad-3
    (the prior alone scores 2); the pair with the lowest score is chosen. The trusted bound is always finite
    (see BOUNDS). The same score, at each checkpoint's
-   chosen bounds, decides between checkpoints.
+   chosen bounds, decides between checkpoints, subject (since session 6) to the uncertainty guard of
+   ``synthetic_uncertainty.py CURRENT CANDIDATE --guard``.
 2. Calibration: with the chosen bounds, the scale of the predictive distribution is fitted on set A
    (stereo_unc.calibration.fit_scale); coverage at 68 / 95 % before and after, on every set.
 

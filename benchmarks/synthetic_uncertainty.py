@@ -3,6 +3,13 @@ export_sweep (never real images).
 
     python benchmarks/synthetic_uncertainty.py CKPT [CKPT ...] [--trusted 1.5] [--hole 0] [--json OUT.json]
     python benchmarks/synthetic_uncertainty.py CKPT_A CKPT_B --cross
+    python benchmarks/synthetic_uncertainty.py CURRENT CANDIDATE --guard
+
+--guard is the uncertainty half of the rule that decides between checkpoints (committed in session 6, before
+stage 5 of the seventh recipe was scored; stage 4 had been shipped on export_sweep's disparity score alone and
+ranked worse on Motorcycle than stage 3): a candidate that export_sweep scores lower replaces the current model
+only if, on every synthetic set, its tv Spearman(total) is at least the current one's minus GUARD_SPEARMAN and
+its AUSE-EPE(total) at most the current one's times GUARD_AUSE.
 
 Per set: Spearman rank correlation of total and of aleatoric variance with |error|, and AUSE-EPE of the total
 variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds; and the same Spearman on
@@ -60,6 +67,24 @@ def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = Non
     return res, sets
 
 
+GUARD_SPEARMAN = 0.01
+GUARD_AUSE = 1.02
+
+
+def uncertainty_guard(current: dict, candidate: dict) -> list[str]:
+    """Reasons the candidate fails the guard (empty: it passes); arguments are :func:`rank_metrics` results."""
+    fails = []
+    for key, cur in current.items():
+        cand = candidate[key]
+        if cand["tv_spearman_total"] < cur["tv_spearman_total"] - GUARD_SPEARMAN:
+            fails.append(f"set {key}: tv Spearman {cand['tv_spearman_total']:.3f} < "
+                         f"{cur['tv_spearman_total']:.3f} - {GUARD_SPEARMAN}")
+        if cand["ause_epe_total"] > cur["ause_epe_total"] * GUARD_AUSE:
+            fails.append(f"set {key}: AUSE-EPE {cand['ause_epe_total']:.3f} > "
+                         f"{cur['ause_epe_total']:.3f} x {GUARD_AUSE}")
+    return fails
+
+
 def cross_ranking(paths: list[str], trusted: float, hole: float) -> dict[str, dict[str, float]]:
     """Per set, Spearman on tv pixels of checkpoint a's total variance against checkpoint b's |error|, for every
     ordered pair (a, b): separates "its uncertainty ranks worse" (row a low for every b) from "its errors are
@@ -85,8 +110,12 @@ def main() -> None:
     ap.add_argument("--json", default="")
     ap.add_argument("--cross", action="store_true", help="tv Spearman of each checkpoint's uncertainty against "
                     "each checkpoint's errors (cross_ranking) instead of the per-checkpoint metrics")
+    ap.add_argument("--guard", action="store_true", help="with CURRENT CANDIDATE: apply the uncertainty guard "
+                    "(module docstring) and exit 1 if the candidate fails it")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.guard and len(args.checkpoints) != 2:
+        ap.error("--guard takes exactly two checkpoints: CURRENT CANDIDATE")
     if args.cross:
         cross = cross_ranking(args.checkpoints, args.trusted, args.hole)
         for i, p in enumerate(args.checkpoints):
@@ -108,6 +137,10 @@ def main() -> None:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)
+    if args.guard:
+        fails = uncertainty_guard(out[args.checkpoints[0]], out[args.checkpoints[1]])
+        print("guard: " + ("PASS" if not fails else "FAIL: " + "; ".join(fails)))
+        raise SystemExit(1 if fails else 0)
 
 
 if __name__ == "__main__":
