@@ -71,6 +71,8 @@ class HybridConfig:
     # residual, and adds to the MoG-EL parameters of the 1/2-resolution head (last layer zero-initialised, so
     # a model widened by --init-from starts where its source was). Hand-crafted matching evidence at the
     # answer itself is the same on any image domain; the half-resolution head only sees learned features.
+    # No shipped weights use it: head-only training did not improve ranking on synthetic data
+    # (configs/hybrid-sgbm-head.toml).
     head_full: bool = False
     # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
     # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
