@@ -1,11 +1,11 @@
 """Cross ranking on a KITTI 2015 frame (a diagnostic for reporting only: nothing is chosen from it).
 
-    python benchmarks/real_cross_ranking.py KITTI_TRAINING_DIR FRAME WEIGHTS_A WEIGHTS_B [--json OUT.json]
+    python benchmarks/real_cross_ranking.py KITTI_ROOT FRAME WEIGHTS_A WEIGHTS_B [--json OUT.json]
 
-Spearman of each model's total variance against each model's |error| on the frame's GT pixels, at eval's KITTI
-range (192). With the same errors, a lower row means that model's uncertainty ranks worse; with the same
-uncertainty, a lower column means that model's errors are harder to rank. The synthetic counterpart is
-``synthetic_uncertainty.py --cross``.
+KITTI_ROOT as for ``stereo-unc eval --dataset kitti2015 --root`` (FRAME e.g. 000046_10). Spearman of each model's
+total variance against each model's |error| on the frame's GT pixels, at eval's disparity range. With the
+same errors, a lower row means that model's uncertainty ranks worse; with the same uncertainty, a lower column
+means that model's errors are harder to rank. The synthetic counterpart is ``synthetic_uncertainty.py --cross``.
 """
 
 from __future__ import annotations
@@ -13,14 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 
-import cv2
 import numpy as np
 import torch
 
-from stereo_unc.evaluation.evaluate import KITTI_DEFAULT_MAX_DISP
+from stereo_unc.data.datasets import open_dataset
+from stereo_unc.evaluation.evaluate import default_max_disp
 from stereo_unc.evaluation.uncertainty_metrics import spearman
 from stereo_unc.inference.predictor import Predictor
-from stereo_unc.io.kitti_png import read_kitti_disp
 
 
 def main() -> None:
@@ -31,13 +30,16 @@ def main() -> None:
     ap.add_argument("--json", default="")
     args = ap.parse_args()
     torch.set_num_threads(2)
-    view = {k: cv2.cvtColor(cv2.imread(f"{args.root}/{k}/{args.frame}.png"), cv2.COLOR_BGR2RGB)
-            for k in ("image_2", "image_3")}
-    gt = read_kitti_disp(f"{args.root}/disp_occ_0/{args.frame}.png")
+    by_name = {s.name: s for s in open_dataset("kitti2015", args.root)}
+    if args.frame not in by_name:
+        ap.error(f"no frame {args.frame!r} under {args.root} (have: {', '.join(sorted(by_name))})")
+    s = by_name[args.frame]
+    left, right, gt = s.left, s.right, s.gt
     ok = np.isfinite(gt) & (gt > 0)
+    max_disp, _ = default_max_disp("kitti2015", s)
     err, unc = [], []
     for w in args.weights:
-        p = Predictor(w).predict(view["image_2"], view["image_3"], max_disp=KITTI_DEFAULT_MAX_DISP)
+        p = Predictor(w).predict(left, right, max_disp=max_disp)
         err.append(np.abs(p.disparity - gt)[ok])
         unc.append((p.epistemic + p.aleatoric)[ok])
     out = {f"u{i}-e{j}": spearman(unc[i], err[j]) for i in range(2) for j in range(2)}

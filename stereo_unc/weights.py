@@ -311,11 +311,11 @@ def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> No
     src = load_weights(spec).model
     if src is None:
         raise WeightsError(f"{spec}: classical weights have no parameters to initialise from")
-    own = model.state_dict()
+    own, src_state = model.state_dict(), src.state_dict()
     for prefix in skip:
-        if not any(k.startswith(prefix) for k in src.state_dict()):
+        if not any(k.startswith(prefix) for k in src_state):
             raise WeightsError(f"init.reset {prefix!r} matches no parameter of {spec}")
-    theirs = {k: v for k, v in src.state_dict().items() if not k.startswith(tuple(skip))}
+    theirs = {k: v for k, v in src_state.items() if not k.startswith(tuple(skip))}
     taken = {k: v for k, v in theirs.items() if k in own and own[k].shape == v.shape}
     for k, v in theirs.items():
         o = own.get(k)
