@@ -11,9 +11,12 @@ ranked worse on Motorcycle than stage 3): a candidate that export_sweep scores l
 only if, on every synthetic set, its tv Spearman(total) is at least the current one's minus GUARD_SPEARMAN and
 its AUSE-EPE(total) at most the current one's times GUARD_AUSE.
 
-Per set: Spearman rank correlation of total and of aleatoric variance with |error|, and AUSE-EPE of the total
-variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds; and the same Spearman on
-the pixels whose prior is trusted and visible ("tv": SGBM valid, not occluded). Over all pixels the ranking is
+Per set: Spearman rank correlation of total and of aleatoric variance with |error|, AUSE-EPE of the total
+variance (stereo_unc.evaluation.uncertainty_metrics), at the given residual bounds, and the size of the variance
+against the errors (mean |error|^2 / mean total variance, and the median of |error|^2 / variance: about 1 and
+below 1 for a variance of the right size; uncalibrated: divide by calibration_scale^2 for the exported
+model); and the same Spearman on the pixels whose prior is trusted and visible ("tv": SGBM valid, not
+occluded). Over all pixels the ranking is
 dominated by separating gross errors (holes, the image border) from the rest; the tv subset is the regime of
 real pairs with dense, mostly small errors (KITTI: EPE about 1 px), where ranking fine errors is what counts.
 """
@@ -34,19 +37,22 @@ from stereo_unc.training.checkpoint import load_safely
 
 
 def pixel_arrays(m: torch.nn.Module, vset: list[dict]) -> dict[str, np.ndarray]:
-    """Per pixel with finite GT over one synthetic set: |error|, total and aleatoric variance, and the tv mask
-    (prior trusted and pixel visible), each concatenated over the set's pairs."""
+    """Per pixel with finite GT over one synthetic set: |error|, total and aleatoric variance, the
+    responsibility-weighted alpha - 1, and the tv mask (prior trusted and pixel visible), each concatenated over
+    the set's pairs."""
     K = api.mog_k(m)
-    parts: dict[str, list[np.ndarray]] = {"err": [], "total": [], "aleatoric": [], "tv": []}
+    parts: dict[str, list[np.ndarray]] = {"err": [], "total": [], "aleatoric": [], "alpha_m1": [], "tv": []}
     for o, b in zip(_run(m, vset), vset, strict=True):
         g = b["disp"][0].numpy()
         ok = np.isfinite(g)
-        mo = mogel.moments(mogel.activate(o["mog_raw"], K))
+        params = mogel.activate(o["mog_raw"], K)
+        mo = mogel.moments(params)
         trusted = b["prior_valid"].reshape(g.shape).numpy() > 0.5
         visible = ~b["occ"][0].numpy() if "occ" in b else np.ones_like(ok)
         parts["err"].append(np.abs(o["disp"][0].numpy() - g)[ok])
         parts["total"].append(mo.total[0].numpy()[ok])
         parts["aleatoric"].append(mo.aleatoric[0].numpy()[ok])
+        parts["alpha_m1"].append((params.p * (params.alpha - 1.0)).sum(-1)[0].numpy()[ok])
         parts["tv"].append((trusted & visible)[ok])
     return {k: np.concatenate(v) for k, v in parts.items()}
 
@@ -63,7 +69,11 @@ def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = Non
         res[key] = {"spearman_total": spearman(u, e), "spearman_aleatoric": spearman(a, e),
                     "ause_epe_total": ause(sparsification(e, u, 20, "epe")),
                     "tv_fraction": float(t.mean()), "tv_epe": float(e[t].mean()),
-                    "tv_spearman_total": spearman(u[t], e[t]), "tv_spearman_aleatoric": spearman(a[t], e[t])}
+                    "tv_spearman_total": spearman(u[t], e[t]), "tv_spearman_aleatoric": spearman(a[t], e[t]),
+                    "err2_over_var": float(np.mean(e.astype(np.float64) ** 2) / np.mean(u.astype(np.float64))),
+                    "median_err2_over_var": float(np.median(e.astype(np.float64) ** 2 / u)),
+                    "alpha_m1_p50": float(np.median(px["alpha_m1"])),
+                    "alpha_m1_p99": float(np.percentile(px["alpha_m1"], 99))}
     return res, sets
 
 
@@ -133,7 +143,9 @@ def main() -> None:
         print(path + ": " + " | ".join(
             f"{k} Spearman total {r['spearman_total']:.3f} aleatoric {r['spearman_aleatoric']:.3f} "
             f"AUSE-EPE {r['ause_epe_total']:.3f} tv Spearman total {r['tv_spearman_total']:.3f} "
-            f"aleatoric {r['tv_spearman_aleatoric']:.3f}" for k, r in res.items()), flush=True)
+            f"aleatoric {r['tv_spearman_aleatoric']:.3f} mean err^2 / mean var {r['err2_over_var']:.3g} "
+            f"median err^2 / var {r['median_err2_over_var']:.3g} alpha-1 p50 {r['alpha_m1_p50']:.3g} "
+            f"p99 {r['alpha_m1_p99']:.3g}" for k, r in res.items()), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

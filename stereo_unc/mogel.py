@@ -42,6 +42,7 @@ __all__ = [
     "MoGParams",
     "Moments",
     "activate",
+    "alpha_floor_raw",
     "component_nll",
     "from_parts",
     "interval",
@@ -151,6 +152,27 @@ def activate(raw: Tensor, K: int) -> MoGParams:  # noqa: N803
     alpha_raw = raw[..., 1 + 2 * K : 1 + 3 * K]
     beta_raw = raw[..., 1 + 3 * K : 1 + 4 * K]
     return from_parts(gamma, logits, nu_raw, alpha_raw, beta_raw)
+
+
+def alpha_floor_raw(alpha_raw: Tensor, alpha_min: float) -> Tensor:
+    """Raw ``alpha`` values for which :func:`activate` yields ``alpha = alpha_min + softplus(alpha_raw) + EPS``.
+
+    The paper's activation (Section 3.3: softplus plus 1) only guarantees ``alpha > 1``. Trained with the
+    evidence regulariser (Eq. ``loss_regularize``, whose gradient in ``alpha`` is ``lam |y - gamma| > 0``
+    everywhere), ``alpha`` can settle at that floor, where the Student-t has 2 degrees of freedom and the
+    variances of Eqs. ``aleatoric_component`` / ``epistemic`` (both divide by ``alpha - 1``) diverge: the
+    reported variances then measure ``1 / EPS``, not the data. A floor ``alpha_min > 1`` keeps both finite
+    (total variance at most ``alpha_min / (alpha_min - 1)`` times the squared Student-t scale); heavier tails
+    are still available through the mixture over ``k``. Implemented as a map on the raw output, so the raw
+    layout and :func:`activate` are unchanged: ``softplus^-1(alpha_min - 1 + softplus(alpha_raw))``.
+    ``alpha_min = 1`` returns ``alpha_raw`` itself.
+    """
+    if not (alpha_min >= 1.0 and math.isfinite(alpha_min)):
+        raise OptionError(f"alpha_min must be a finite number >= 1, got {alpha_min}")
+    if alpha_min == 1.0:
+        return alpha_raw
+    x = (alpha_min - 1.0) + F.softplus(alpha_raw)  # >= alpha_min - 1 > 0: the inverse below is well defined
+    return x + torch.log(-torch.expm1(-x))
 
 
 def rescale(params: MoGParams, s: float) -> MoGParams:

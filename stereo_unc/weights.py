@@ -301,9 +301,26 @@ def load_weights(spec: str) -> LoadedWeights:
     return LoadedWeights(model.eval(), rec.name, digest, rec.name, {"format": "record"})
 
 
+def _row_reset(entry: str, src_state: dict[str, torch.Tensor], own: dict[str, torch.Tensor],
+               spec: str) -> tuple[str, int, int]:
+    """Parse and check an ``init.reset`` entry ``NAME[a:b]``: (name, a, b)."""
+    name, _, sl = entry[:-1].partition("[")
+    lo, sep, hi = sl.partition(":")
+    if not (sep and lo.strip().isdigit() and hi.strip().isdigit()):
+        raise WeightsError(f"init.reset {entry!r}: expected NAME[a:b] with whole numbers a < b")
+    a, b = int(lo), int(hi)
+    if name not in src_state or name not in own or src_state[name].shape != own[name].shape:
+        raise WeightsError(f"init.reset {entry!r}: {name!r} is not a parameter of both {spec} and the model")
+    if not (0 <= a < b <= src_state[name].shape[0]):
+        raise WeightsError(f"init.reset {entry!r}: rows {a}:{b} outside 0:{src_state[name].shape[0]}")
+    return name, a, b
+
+
 def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> None:
     """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree, except
-    names starting with a prefix in ``skip`` (``init.reset``: those keep the model's fresh initialisation).
+    names starting with a prefix in ``skip`` (``init.reset``: those keep the model's fresh initialisation). An
+    entry ``NAME[a:b]`` resets only rows ``a:b`` (first axis: output channels) of parameter ``NAME``, e.g. the
+    alpha outputs of a MoG-EL head whose other outputs are kept.
 
     A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
     ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
@@ -312,10 +329,15 @@ def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> No
     if src is None:
         raise WeightsError(f"{spec}: classical weights have no parameters to initialise from")
     own, src_state = model.state_dict(), src.state_dict()
-    for prefix in skip:
+    rows = [_row_reset(entry, src_state, own, spec) for entry in skip if entry.endswith("]")]
+    prefixes = tuple(entry for entry in skip if not entry.endswith("]"))
+    for prefix in prefixes:
         if not any(k.startswith(prefix) for k in src_state):
             raise WeightsError(f"init.reset {prefix!r} matches no parameter of {spec}")
-    theirs = {k: v for k, v in src_state.items() if not k.startswith(tuple(skip))}
+    theirs = {k: v for k, v in src_state.items() if not k.startswith(prefixes)} if prefixes else dict(src_state)
+    for name, a, b in rows:  # those output rows keep the model's fresh values
+        theirs[name] = theirs[name].clone()
+        theirs[name][a:b] = own[name][a:b]
     taken = {k: v for k, v in theirs.items() if k in own and own[k].shape == v.shape}
     for k, v in theirs.items():
         o = own.get(k)

@@ -43,3 +43,16 @@ def test_weights_list_prints_every_name_in_full_at_80_columns():
     assert out.returncode == 0, out.stderr
     for name in records():
         assert f" {name} " in out.stdout, name  # a whole cell, not elided with '…' or folded
+
+
+def test_network_records_describe_their_files_config():
+    """Every shipped network record's [config] table states the model config its weights file carries."""
+    for name in records():
+        rec = get_record(name)
+        if rec.kind != "network" or "config" not in rec.data:
+            continue
+        cfg = load_weights(name).model.cfg.to_dict()
+        stated = rec.data["config"]
+        assert {k: cfg[k] for k in stated} == stated, name
+        if cfg.get("alpha_min", 1.0) != 1.0:
+            assert "alpha_min" in stated, name

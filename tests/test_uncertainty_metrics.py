@@ -128,3 +128,6 @@ def test_summarise_uncertainty_on_calibrated_gaussian_predictions() -> None:
     sp = U.sparsification(err, sigma, 20)
     assert s["ause_epe"] == pytest.approx(U.ause(sp)) and s["pixels"] == n and s["steps"] == 20
     assert s["auc_conf"] >= s["auc_opt"]
+    var = U.summarise_uncertainty(err, sigma**2, gt, steps=20)["err2_over_var"]
+    assert var == pytest.approx(1.0, abs=0.03)  # Gaussian errors with exactly this variance
+    assert U.summarise_uncertainty(err, 1e6 * sigma**2, gt)["err2_over_var"] < 1e-5

@@ -78,6 +78,7 @@ _UNC: list[Column] = [
     ("AUC-conf", ("auc_conf",)),
     ("AUC-opt", ("auc_opt",)),
     ("Spearman", ("spearman",)),
+    ("err²/var", ("err2_over_var",)),
 ]
 _PRED: list[Column] = [
     ("NLL", ("nll",)),
@@ -145,6 +146,8 @@ def _fmt(v: Any, digits: int = 3) -> str:
     if isinstance(v, (int, float)):
         if isinstance(v, float) and math.isnan(v):
             return "nan"
+        if v and abs(v) < 0.5 * 10.0**-digits:  # would print as 0.000: keep its size visible
+            return f"{v:.2e}"
         return f"{v:.{digits}f}"
     return str(v)
 

@@ -252,6 +252,7 @@ def summarise_uncertainty(
 
     Keys: ``ause_epe``, ``aurg_epe``, ``ause_bad3``, ``aurg_bad3`` (``steps`` steps, normalised or not as
     ``normalise``), ``auc_conf`` / ``auc_opt`` / ``auc_eps`` (bad-``tau``, Poggi et al.), ``spearman``,
+    ``err2_over_var`` (``mean(err^2) / mean(unc)``: about 1 when ``unc`` is a variance of the right size),
     ``nll`` (mean of the per-pixel predictive NLL map ``nll`` over valid pixels, when given),
     ``coverage@L`` and ``sharpness@L`` for each nominal level ``L`` of ``intervals`` (``{level: (lo, hi)}``,
     e.g. from ``stereo_unc.mogel.interval``; needs ``gt``), ``auce`` over those levels, ``pixels`` and
@@ -270,6 +271,8 @@ def summarise_uncertainty(
     ac = auc_confidence(e, u, None, tau)
     out["auc_conf"], out["auc_opt"], out["auc_eps"] = ac["auc"], ac["opt"], ac["eps"]
     out["spearman"] = spearman(u, e)
+    mu = float(u.mean())
+    out["err2_over_var"] = float(np.mean(e * e) / mu) if mu > 0 else float("nan")
     if nll is not None:
         nv = np.asarray(nll, dtype=np.float64).ravel()
         if nv.size != m.size:

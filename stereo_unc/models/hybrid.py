@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stereo_unc import mogel
 from stereo_unc.models.matching import (
     census_bits,
     census_volume,
@@ -74,6 +75,10 @@ class HybridConfig:
     # No shipped weights use it: head-only training did not improve ranking on synthetic data
     # (configs/hybrid-sgbm-head.toml).
     head_full: bool = False
+    # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
+    # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
+    # synthetic pixels below 1 + 6e-6), so their variances are ~1e6 times the squared Student-t scale.
+    alpha_min: float = 1.0
     # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
     # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
     calibration_scale: float = 1.0
@@ -281,6 +286,10 @@ class HybridStereo(nn.Module):
             cost_g = local_cost(bl, br, g, self.offsets)
             hin = torch.cat([x[..., :h, :w], f0[..., :h, :w], cost_g, torch.tanh((g - d0.detach()) / 4.0)], 1)
             mog = mog + self.head(hin)
+        if self.cfg.alpha_min != 1.0:
+            k = self.cfg.K
+            mog = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
+                             mog[:, 3 * k :]], 1)
         raw = torch.cat([gamma, mog], 1).permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
