@@ -1,5 +1,5 @@
 """alpha_min: the floor on the evidential alpha (stereo_unc.mogel.alpha_floor_raw), the hybrid model option that
-applies it, and the row-wise init.reset its recipe uses."""
+applies it, and its recipe (the row-wise init.reset it uses is tested in test_head_full.py)."""
 
 from pathlib import Path
 
@@ -9,10 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from stereo_unc import mogel
-from stereo_unc.errors import OptionError, WeightsError
+from stereo_unc.errors import OptionError
 from stereo_unc.models.hybrid import HybridConfig, HybridStereo
-from stereo_unc.training.checkpoint import FORMAT, save_atomic
-from stereo_unc.weights import load_state_into
 
 CFG = {"K": 3, "width": 8, "levels": 3, "sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
        "border_features": True}
@@ -62,25 +60,6 @@ def test_hybrid_alpha_min_changes_alpha_only():
     for name in ("p", "nu", "beta"):
         assert torch.equal(getattr(pa, name), getattr(pb, name))
     assert torch.allclose(pb.alpha, pa.alpha + 1.0, atol=1e-5)
-
-
-def test_init_reset_rows_keeps_only_those_rows_fresh(tmp_path):
-    torch.manual_seed(0)
-    src = HybridStereo(HybridConfig(**CFG))
-    save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": src.cfg.to_dict(),
-                 "state_dict": src.state_dict()}, tmp_path / "src.pt")
-    torch.manual_seed(5)
-    dst = HybridStereo(HybridConfig(**CFG, alpha_min=2.0))
-    fresh_w = dst.refine.mog_head[1].weight.detach().clone()
-    load_state_into(dst, str(tmp_path / "src.pt"), ["refine.mog_head.1.weight[6:9]", "refine.mog_head.1.bias[6:9]"])
-    w, sw = dst.refine.mog_head[1].weight, src.refine.mog_head[1].weight
-    assert torch.equal(w[6:9], fresh_w[6:9]) and not torch.equal(w[6:9], sw[6:9])
-    assert torch.equal(w[:6], sw[:6]) and torch.equal(w[9:], sw[9:])
-    assert torch.equal(dst.refine.mog_head[1].bias[:6], src.refine.mog_head[1].bias[:6])
-    for bad, msg in (("refine.mog_head.1.weight[9:99]", "outside"), ("refine.nothing[0:1]", "not a parameter"),
-                     ("refine.mog_head.1.weight[a:b]", "whole numbers")):
-        with pytest.raises(WeightsError, match=msg):
-            load_state_into(dst, str(tmp_path / "src.pt"), [bad])
 
 
 def test_alpha_recipe_resets_the_alpha_rows_of_its_k():

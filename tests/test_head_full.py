@@ -1,13 +1,16 @@
-"""HybridConfig.head_full: the full-resolution uncertainty branch and its head-only training recipe."""
+"""HybridConfig.head_full: the full-resolution uncertainty branch and its head-only training recipe; init.reset."""
 
 from pathlib import Path
 
+import pytest
 import tomllib
 import torch
 
 from stereo_unc import mogel
+from stereo_unc.errors import WeightsError
 from stereo_unc.models.hybrid import HybridConfig, HybridStereo
 from stereo_unc.training.loop import _freeze
+from stereo_unc.weights import load_state_into
 
 CFG = {"K": 3, "width": 8, "levels": 3, "sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
        "border_features": True}
@@ -23,7 +26,6 @@ def _inputs(seed: int = 0) -> tuple[torch.Tensor, ...]:
 
 def test_widened_model_starts_where_its_source_was(tmp_path):
     from stereo_unc.training.checkpoint import FORMAT, save_atomic
-    from stereo_unc.weights import load_state_into
 
     torch.manual_seed(0)
     src = HybridStereo(HybridConfig(**CFG)).eval()
@@ -67,23 +69,40 @@ def test_recipe_freeze_list_trains_uncertainty_only():
     assert not torch.allclose(before["mog_raw"][..., 1:], after["mog_raw"][..., 1:])
 
 
-def test_init_reset_keeps_fresh_initialisation(tmp_path):
-    import pytest
-
-    from stereo_unc.errors import WeightsError
+def _saved_source(tmp_path: Path) -> tuple[HybridStereo, str]:
     from stereo_unc.training.checkpoint import FORMAT, save_atomic
-    from stereo_unc.weights import load_state_into
 
     torch.manual_seed(0)
     src = HybridStereo(HybridConfig(**CFG))
     save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": src.cfg.to_dict(),
                  "state_dict": src.state_dict()}, tmp_path / "src.pt")
     torch.manual_seed(5)
+    return src, str(tmp_path / "src.pt")
+
+
+def test_init_reset_keeps_fresh_initialisation(tmp_path):
+    src, path = _saved_source(tmp_path)
     dst = HybridStereo(HybridConfig(**CFG))
     fresh = dst.refine.mog_head[1].weight.detach().clone()
-    load_state_into(dst, str(tmp_path / "src.pt"), ["refine.mog_head.1"])
+    load_state_into(dst, path, ["refine.mog_head.1"])
     assert torch.equal(dst.refine.mog_head[1].weight, fresh)
     assert not torch.equal(fresh, src.refine.mog_head[1].weight)
     assert torch.equal(dst.refine.mog_head[0][0].weight, src.refine.mog_head[0][0].weight)
     with pytest.raises(WeightsError, match="matches no parameter"):
-        load_state_into(dst, str(tmp_path / "src.pt"), ["refine.nothing"])
+        load_state_into(dst, path, ["refine.nothing"])
+
+
+def test_init_reset_rows_keeps_only_those_rows_fresh(tmp_path):
+    """``NAME[a:b]`` entries (the alpha-floor recipe resets the head's alpha rows this way)."""
+    src, path = _saved_source(tmp_path)
+    dst = HybridStereo(HybridConfig(**CFG, alpha_min=2.0))
+    fresh_w = dst.refine.mog_head[1].weight.detach().clone()
+    load_state_into(dst, path, ["refine.mog_head.1.weight[6:9]", "refine.mog_head.1.bias[6:9]"])
+    w, sw = dst.refine.mog_head[1].weight, src.refine.mog_head[1].weight
+    assert torch.equal(w[6:9], fresh_w[6:9]) and not torch.equal(w[6:9], sw[6:9])
+    assert torch.equal(w[:6], sw[:6]) and torch.equal(w[9:], sw[9:])
+    assert torch.equal(dst.refine.mog_head[1].bias[:6], src.refine.mog_head[1].bias[:6])
+    for bad, msg in (("refine.mog_head.1.weight[9:99]", "outside"), ("refine.nothing[0:1]", "not a parameter"),
+                     ("refine.mog_head.1.weight[a:b]", "whole numbers")):
+        with pytest.raises(WeightsError, match=msg):
+            load_state_into(dst, path, [bad])
