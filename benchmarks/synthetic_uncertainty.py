@@ -31,17 +31,17 @@ import torch
 from export_sweep import _run, model_at, synthetic_sets
 
 from stereo_unc import mogel
-from stereo_unc.evaluation.uncertainty_metrics import ause, sparsification, spearman
+from stereo_unc.evaluation.uncertainty_metrics import ause, err2_over_var, sparsification, spearman
 from stereo_unc.models import api
 from stereo_unc.training.checkpoint import load_safely
 
 
 def pixel_arrays(m: torch.nn.Module, vset: list[dict]) -> dict[str, np.ndarray]:
     """Per pixel with finite GT over one synthetic set: |error|, total and aleatoric variance, the
-    responsibility-weighted alpha - 1, and the tv mask (prior trusted and pixel visible), each concatenated over
+    responsibility-weighted alpha - 1 and nu, and the tv mask (prior trusted and pixel visible), each concatenated over
     the set's pairs."""
     K = api.mog_k(m)
-    parts: dict[str, list[np.ndarray]] = {"err": [], "total": [], "aleatoric": [], "alpha_m1": [], "tv": []}
+    parts: dict[str, list[np.ndarray]] = {"err": [], "total": [], "aleatoric": [], "alpha_m1": [], "nu": [], "tv": []}
     for o, b in zip(_run(m, vset), vset, strict=True):
         g = b["disp"][0].numpy()
         ok = np.isfinite(g)
@@ -53,6 +53,7 @@ def pixel_arrays(m: torch.nn.Module, vset: list[dict]) -> dict[str, np.ndarray]:
         parts["total"].append(mo.total[0].numpy()[ok])
         parts["aleatoric"].append(mo.aleatoric[0].numpy()[ok])
         parts["alpha_m1"].append((params.p * (params.alpha - 1.0)).sum(-1)[0].numpy()[ok])
+        parts["nu"].append((params.p * params.nu).sum(-1)[0].numpy()[ok])
         parts["tv"].append((trusted & visible)[ok])
     return {k: np.concatenate(v) for k, v in parts.items()}
 
@@ -70,10 +71,11 @@ def rank_metrics(path: str, trusted: float, hole: float, sets: dict | None = Non
                     "ause_epe_total": ause(sparsification(e, u, 20, "epe")),
                     "tv_fraction": float(t.mean()), "tv_epe": float(e[t].mean()),
                     "tv_spearman_total": spearman(u[t], e[t]), "tv_spearman_aleatoric": spearman(a[t], e[t]),
-                    "err2_over_var": float(np.mean(e.astype(np.float64) ** 2) / np.mean(u.astype(np.float64))),
+                    "err2_over_var": err2_over_var(e, u),
                     "median_err2_over_var": float(np.median(e.astype(np.float64) ** 2 / u)),
                     "alpha_m1_p50": float(np.median(px["alpha_m1"])),
-                    "alpha_m1_p99": float(np.percentile(px["alpha_m1"], 99))}
+                    "alpha_m1_p99": float(np.percentile(px["alpha_m1"], 99)),
+                    "spearman_nu": spearman(px["nu"], e)}
     return res, sets
 
 
@@ -145,7 +147,7 @@ def main() -> None:
             f"AUSE-EPE {r['ause_epe_total']:.3f} tv Spearman total {r['tv_spearman_total']:.3f} "
             f"aleatoric {r['tv_spearman_aleatoric']:.3f} mean err^2 / mean var {r['err2_over_var']:.3g} "
             f"median err^2 / var {r['median_err2_over_var']:.3g} alpha-1 p50 {r['alpha_m1_p50']:.3g} "
-            f"p99 {r['alpha_m1_p99']:.3g}" for k, r in res.items()), flush=True)
+            f"p99 {r['alpha_m1_p99']:.3g} Spearman nu {r['spearman_nu']:.3f}" for k, r in res.items()), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -41,6 +41,7 @@ __all__ = [
     "auc_confidence",
     "spearman",
     "coverage",
+    "err2_over_var",
     "calibration_curve",
     "sharpness",
     "summarise_uncertainty",
@@ -211,6 +212,14 @@ def spearman(unc: np.ndarray, err: np.ndarray, max_pixels: int = 1_000_000, seed
     return float(spearmanr(u, e).statistic)
 
 
+def err2_over_var(err: np.ndarray, var: np.ndarray) -> float:
+    """``mean(err^2) / mean(var)`` over all given pixels (float64): about 1 when ``var`` is a variance of the
+    right size (px^2 against px^2), far below 1 when it is too large; NaN when ``mean(var) <= 0``."""
+    e = np.asarray(err, dtype=np.float64).ravel()
+    mv = float(np.mean(np.asarray(var, dtype=np.float64)))
+    return float(np.mean(e * e) / mv) if mv > 0 else float("nan")
+
+
 def coverage(lo: np.ndarray, hi: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None) -> float:
     """Fraction of pixels with ``lo <= gt <= hi`` among those with finite lo, hi and gt (and ``mask``)."""
     lo_, hi_, g = (np.asarray(a, dtype=np.float64).ravel() for a in (lo, hi, gt))
@@ -271,8 +280,7 @@ def summarise_uncertainty(
     ac = auc_confidence(e, u, None, tau)
     out["auc_conf"], out["auc_opt"], out["auc_eps"] = ac["auc"], ac["opt"], ac["eps"]
     out["spearman"] = spearman(u, e)
-    mu = float(u.mean())
-    out["err2_over_var"] = float(np.mean(e * e) / mu) if mu > 0 else float("nan")
+    out["err2_over_var"] = err2_over_var(e, u)
     if nll is not None:
         nv = np.asarray(nll, dtype=np.float64).ravel()
         if nv.size != m.size:
