@@ -65,7 +65,8 @@ STAGES: dict[str, tuple[tuple[str, str], ...]] = {
     "sttr": (("backbone", "backbone"), ("tokenizer", "tokenizer"), ("position encoding", "pos_encoder"),
              ("transformer", "transformer"), ("regression/OT", "regression_head"),
              ("CAL", "regression_head.cal"), ("MoG heads", "mog_head")),
-    "hybrid": (("coarse matching", "coarse"), ("refine U-Net", "refine"), ("MoG heads", "refine.mog_head")),
+    "hybrid": (("coarse matching", "coarse"), ("refine U-Net", "refine"), ("MoG heads", "refine.mog_head"),
+               ("uncertainty U-Net", "unc")),
 }
 #: the part of the network in no stage module
 RESIDUAL_STAGE = {
@@ -319,6 +320,7 @@ def strip_heads(predictor: Any) -> None:
     else:
         model.refine.mog_head = _NoMoGHead()
         model.head = None  # the full-resolution uncertainty branch (HybridConfig.head_full), if any
+        model.unc = None  # the uncertainty U-Net (HybridConfig.unc_branch), if any
     predictor.K = None
 
 

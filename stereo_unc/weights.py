@@ -316,11 +316,23 @@ def _row_reset(entry: str, src_state: dict[str, torch.Tensor], own: dict[str, to
     return name, a, b
 
 
-def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> None:
+def _copy_rule(entry: str, src_state: dict[str, torch.Tensor], spec: str) -> tuple[str, str]:
+    """Parse and check an ``init.copy`` entry ``SRC->DST`` (module prefixes): (src, dst)."""
+    a, sep, b = (part.strip() for part in entry.partition("->"))
+    if not (sep and a and b):
+        raise WeightsError(f"init.copy {entry!r}: expected SRC->DST (module prefixes, e.g. refine->unc)")
+    if not any(k.startswith(a + ".") for k in src_state):
+        raise WeightsError(f"init.copy {entry!r}: {a!r} matches no parameter of {spec}")
+    return a, b
+
+
+def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = (), copy: Sequence[str] = ()) -> None:
     """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree, except
     names starting with a prefix in ``skip`` (``init.reset``: those keep the model's fresh initialisation). An
     entry ``NAME[a:b]`` resets only rows ``a:b`` (first axis: output channels) of parameter ``NAME``, e.g. the
-    alpha outputs of a MoG-EL head whose other outputs are kept.
+    alpha outputs of a MoG-EL head whose other outputs are kept. An entry ``SRC->DST`` of ``copy``
+    (``init.copy``) also offers every source parameter under module ``SRC`` to the model as ``DST`` + the rest of
+    its name, e.g. ``refine->unc`` starts an uncertainty branch as a copy of the source's refinement U-Net.
 
     A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
     ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
@@ -338,6 +350,9 @@ def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = ()) -> No
     for name, a, b in rows:  # those output rows keep the model's fresh values
         theirs[name] = theirs[name].clone()
         theirs[name][a:b] = own[name][a:b]
+    for a, b in [_copy_rule(entry, src_state, spec) for entry in copy]:
+        for k in [k for k in theirs if k.startswith(a + ".")]:
+            theirs[b + k[len(a):]] = theirs[k]
     taken = {k: v for k, v in theirs.items() if k in own and own[k].shape == v.shape}
     for k, v in theirs.items():
         o = own.get(k)

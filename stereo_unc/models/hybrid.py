@@ -75,6 +75,13 @@ class HybridConfig:
     # No shipped weights use it: head-only training did not improve ranking on synthetic data
     # (configs/hybrid-sgbm-head.toml).
     head_full: bool = False
+    # Separate uncertainty U-Net (a second RefineUNet without the residual path): the refinement U-Net then
+    # only produces gamma, and the MoG-EL parameters come from the branch, which reads the refinement's inputs
+    # plus the census cost around the final gamma (offsets -radius..radius) and tanh((gamma - d0) / 4). Lets
+    # the uncertainty features be trained without moving gamma (freeze ``refine``); ``init.copy =
+    # ["refine->unc"]`` starts the branch as a copy of a source's U-Net and MoG head (new inputs at zero), so
+    # it starts exactly at the source's uncertainty.
+    unc_branch: bool = False
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
     # synthetic pixels below 1 + 6e-6), so their variances are ~1e6 times the squared Student-t scale.
@@ -160,13 +167,14 @@ class RefineUNet(nn.Module):
     full-resolution skip, so edges stay sharp.
     """
 
-    def __init__(self, cfg: HybridConfig) -> None:
+    def __init__(self, cfg: HybridConfig, extra_in: int = 0, residual: bool = True, mog: bool = True) -> None:
         super().__init__()
         w = cfg.width
         full = max(8, w // 2)
         chans = [w * (2 * i if i else 1) for i in range(cfg.levels)]  # 1/2 .. 1/2^levels: 16, 32, 64, 96
         ncost = 2 * cfg.radius + 1
-        self.in_channels = 3 + 2 + ncost + (4 if cfg.fill_features else 0) + (3 if cfg.border_features else 0)
+        self.in_channels = (3 + 2 + ncost + (4 if cfg.fill_features else 0) + (3 if cfg.border_features else 0)
+                            + extra_in)
         self.full_channels = full
         self.full = _conv(self.in_channels, full)
         self.to_half = nn.Sequential(_conv(full, chans[0], 2), _Res(chans[0]))
@@ -174,14 +182,21 @@ class RefineUNet(nn.Module):
                                    for i in range(len(chans) - 1)])
         self.up = nn.ModuleList([nn.Sequential(_conv(chans[i + 1] + chans[i], chans[i]), _Res(chans[i]))
                                  for i in reversed(range(len(chans) - 1))])
-        self.fuse = nn.Sequential(_conv(chans[0] + full, full), nn.Conv2d(full, full, 3, 1, 1), nn.LeakyReLU(0.1))
-        self.res_head = nn.Conv2d(full, 1, 3, 1, 1)
-        nn.init.zeros_(self.res_head.weight)
-        nn.init.zeros_(self.res_head.bias)
-        self.mog_head = nn.Sequential(_conv(chans[0], chans[0]), nn.Conv2d(chans[0], 4 * cfg.K, 1))
+        self.fuse: nn.Module | None = None
+        self.res_head: nn.Module | None = None
+        self.mog_head: nn.Module | None = None
+        if residual:
+            self.fuse = nn.Sequential(_conv(chans[0] + full, full), nn.Conv2d(full, full, 3, 1, 1),
+                                      nn.LeakyReLU(0.1))
+            self.res_head = nn.Conv2d(full, 1, 3, 1, 1)
+            nn.init.zeros_(self.res_head.weight)
+            nn.init.zeros_(self.res_head.bias)
+        if mog:
+            self.mog_head = nn.Sequential(_conv(chans[0], chans[0]), nn.Conv2d(chans[0], 4 * cfg.K, 1))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Residual [N,1,H,W], MoG-EL raw parameters [N,4K,H,W] and the full-resolution features f0."""
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+        """Residual [N,1,H,W], MoG-EL raw parameters [N,4K,H,W] (each None where this U-Net was built without
+        that output) and the full-resolution features f0."""
         f0 = self.full(x)
         feats = [self.to_half(f0)]
         for d in self.down:
@@ -191,9 +206,12 @@ class RefineUNet(nn.Module):
             skip = feats[len(feats) - 2 - i]
             y = F.interpolate(y, size=skip.shape[-2:], mode="bilinear", align_corners=False)
             y = u(torch.cat([y, skip], 1))
-        mog = F.interpolate(self.mog_head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
-        yf = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        res = self.res_head(self.fuse(torch.cat([yf, f0], 1)))
+        mog = res = None
+        if self.mog_head is not None:
+            mog = F.interpolate(self.mog_head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        if self.res_head is not None and self.fuse is not None:
+            yf = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            res = self.res_head(self.fuse(torch.cat([yf, f0], 1)))
         return res, mog, f0
 
 
@@ -223,9 +241,12 @@ class HybridStereo(nn.Module):
         if cfg.prior not in ("sgbm", "census", "learned"):
             raise ValueError(f"unknown prior {cfg.prior!r}")
         self.cfg = cfg
+        if cfg.unc_branch and cfg.head_full:
+            raise ValueError("unc_branch and head_full are alternatives: choose one")
         self.coarse = CoarseMatcher(cfg) if cfg.prior != "sgbm" else None
-        self.refine = RefineUNet(cfg)
         ncost = 2 * cfg.radius + 1
+        self.refine = RefineUNet(cfg, mog=not cfg.unc_branch)
+        self.unc = RefineUNet(cfg, extra_in=ncost + 1, residual=False) if cfg.unc_branch else None
         self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
                      if cfg.head_full else None)
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)
@@ -272,7 +293,8 @@ class HybridStereo(nn.Module):
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         res, mog, f0 = self.refine(x)
-        res, mog = res[..., :h, :w], mog[..., :h, :w]
+        assert res is not None
+        res = res[..., :h, :w]
         delta = self.cfg.residual_scale * res
         bound = self.cfg.trusted_residual
         hole = self.cfg.hole_residual
@@ -281,6 +303,14 @@ class HybridStereo(nn.Module):
             b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
             delta = torch.where(valid > 0.5, b_t, b_h)
         gamma = (d0 + delta).clamp(min=0.0)
+        if self.unc is not None:
+            g = gamma.detach()
+            extra = torch.cat([local_cost(bl, br, g, self.offsets), torch.tanh((g - d0.detach()) / 4.0)], 1)
+            if ph or pw:
+                extra = F.pad(extra, (0, pw, 0, ph), mode="replicate")
+            mog = self.unc(torch.cat([x, extra], 1))[1]
+        assert mog is not None
+        mog = mog[..., :h, :w]
         if self.head is not None:
             g = gamma.detach()
             cost_g = local_cost(bl, br, g, self.offsets)
