@@ -21,13 +21,13 @@ Prints the `stereo-unc weights export` flags to use. Real images are never read 
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
 
 from stereo_unc import mogel
 from stereo_unc.calibration import LEVELS, coverage_from_pit, fit_scale
+from stereo_unc.cli.common import emit_json
 from stereo_unc.inference.sgbm import sgbm
 from stereo_unc.models import api
 from stereo_unc.models.registry import create_model
@@ -148,13 +148,12 @@ def main() -> None:
     print(f"export flags: --set trusted_residual={best['trusted_residual']} --set hole_residual="
           f"{best['hole_residual']} --set calibration_scale={cal.scale:.4f}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"checkpoint_step": ck.get("step"), "baselines": stock, "bounds": rows, "chosen": best,
-                       "calibration": cal.to_dict(),
-                       "calibration_other_sets": {
-                           k: {f"{s:g}": {f"{q:g}": v for q, v in c.items()} for s, c in cs.items()}
-                           for k, cs in cov_other.items()}},
-                      f, indent=1)
+        emit_json({"checkpoint_step": ck.get("step"), "baselines": stock, "bounds": rows, "chosen": best,
+                   "calibration": cal.to_dict(),
+                   "calibration_other_sets": {
+                       k: {f"{s:g}": {f"{q:g}": v for q, v in c.items()} for s, c in cs.items()}
+                       for k, cs in cov_other.items()}},
+                  args.json, overwrite=True)
 
 
 if __name__ == "__main__":

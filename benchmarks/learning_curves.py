@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereo_unc.io.atomic import atomic_write_text
+
 COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (23, 190, 207)]
 
@@ -99,8 +101,8 @@ def main() -> None:
         pts = "; ".join(f"{v['minutes']:.0f}: {v['epe']:.2f} / {v['bad3']:.1f} / {v.get('ause_epe_total', 0):.2f}"
                         for v in c["val"])
         lines.append(f"| {c['name']} | {c['steps']} | {c['samples_per_s']:.2f} | {pts} |")
-    Path(a.out + ".md").write_text("\n".join(lines) + "\n")
-    Path(a.out + ".json").write_text(json.dumps(curves, indent=1) + "\n")
+    atomic_write_text(Path(a.out + ".md"), "\n".join(lines) + "\n", overwrite=True)
+    atomic_write_text(Path(a.out + ".json"), json.dumps(curves, indent=1) + "\n", overwrite=True)
     plot(curves, Path(a.out + ".png"), refs=refs)
     print("\n".join(lines))
 

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import cv2
 
+from stereo_unc.io.atomic import atomic_write_text
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -51,7 +53,7 @@ def main() -> None:
     res = {"size": list(size), "weights": a.weights, "max_memory_gb": a.max_memory, "returncode": r.returncode,
            "stderr": r.stderr[-500:], "wall_s": wall, "peak_rss_gb": peak / 2**30, "files": files,
            "tiling": rec.get("tiling"), "timings_s": rec.get("timings_s"), "target_peak_gb": 6.0}
-    Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
+    atomic_write_text(Path(a.out), json.dumps(res, indent=2) + "\n", overwrite=True)
     print(json.dumps({k: res[k] for k in ("returncode", "wall_s", "peak_rss_gb", "tiling")}, indent=1))
 
 

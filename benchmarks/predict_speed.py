@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from stereo_unc.io.atomic import atomic_write_text
+
 
 def main() -> None:
     ap = argparse.ArgumentParser()
@@ -41,7 +43,7 @@ def main() -> None:
     res = {"weights": p.describe(), "size": [741, 497], "threads": a.threads, "repeats": a.repeats,
            "load_s": load_s, "stages_s": table, "machine": platform.processor() or platform.machine(),
            "torch": torch.__version__, "target_s": 3.0}
-    Path(a.out).write_text(json.dumps(res, indent=2) + "\n")
+    atomic_write_text(Path(a.out), json.dumps(res, indent=2) + "\n", overwrite=True)
     for k in stages:
         print(f"{k:10s} median {table[k]['median']:.3f} s  p90 {table[k]['p90']:.3f} s")
     print(f"load {load_s:.2f} s; total median {table['total']['median']:.2f} s (target <= 3 s)")

@@ -13,12 +13,12 @@ alpha - 1 and nu, total variance) and the Spearman of nu with its own |error|.
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
 
 from stereo_unc import mogel
+from stereo_unc.cli.common import emit_json
 from stereo_unc.data.datasets import open_dataset
 from stereo_unc.evaluation.evaluate import default_max_disp
 from stereo_unc.evaluation.uncertainty_metrics import spearman
@@ -65,8 +65,7 @@ def main() -> None:
     if stats:
         out["params"] = stats
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"weights": args.weights, "frame": args.frame, **out}, f, indent=1)
+        emit_json({"weights": args.weights, "frame": args.frame, **out}, args.json, overwrite=True)
 
 
 if __name__ == "__main__":

@@ -17,12 +17,12 @@ Also the occluded / visible split of the GT occlusion mask. Real images are neve
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
 from export_sweep import _run, _stock_sgbm, model_at, synthetic_sets
 
+from stereo_unc.cli.common import emit_json
 from stereo_unc.evaluation.metrics import KITTI_ABS_THRESH, KITTI_REL_THRESH
 from stereo_unc.training.checkpoint import load_safely
 from stereo_unc.training.data import sgbm_range
@@ -83,8 +83,8 @@ def main() -> None:
                                for meth, v in meths.items())
             print(f"  {r:9s} ({meths['model'][r]['n'] / max(1, meths['model']['all']['n']) * 100:5.1f} %): {cells}")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"trusted_residual": args.trusted, "hole_residual": args.hole, "sets": res}, f, indent=1)
+        emit_json({"trusted_residual": args.trusted, "hole_residual": args.hole, "sets": res}, args.json,
+                  overwrite=True)
 
 
 if __name__ == "__main__":

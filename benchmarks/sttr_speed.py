@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stereo_unc.io.atomic import atomic_write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared"
 FIX = SHARED / "fixtures" / "sttr_parity"
@@ -139,7 +141,7 @@ def main() -> None:
                   "../shared/tools/official_sttr/layout.sh, pass --official DIR): ours only")
     result["load_avg_end"] = os.getloadavg()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=1))
+    atomic_write_text(Path(args.out), json.dumps(result, indent=1), overwrite=True)
     print(f"wrote {args.out}")
 
 

@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereo_unc.io.atomic import atomic_write_text
+
 
 def main() -> None:
     """Time render_pair over n seeds after one warm-up call (texture cache)."""
@@ -58,7 +60,7 @@ def main() -> None:
           f"(median {res['median_s_per_pair']:.4f}, p95 {res['p95_s_per_pair']:.4f}), "
           f"{res['pairs_per_s']:.2f} pairs/s on one core")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
+    atomic_write_text(args.out, json.dumps(res, indent=1) + "\n", overwrite=True)
     print(f"wrote {args.out}")
 
 

@@ -24,13 +24,13 @@ real pairs with dense, mostly small errors (KITTI: EPE about 1 px), where rankin
 from __future__ import annotations
 
 import argparse
-import json
 
 import numpy as np
 import torch
 from export_sweep import _run, model_at, synthetic_sets
 
 from stereo_unc import mogel
+from stereo_unc.cli.common import emit_json
 from stereo_unc.evaluation.uncertainty_metrics import ause, err2_over_var, sparsification, spearman
 from stereo_unc.models import api
 from stereo_unc.training.checkpoint import load_safely
@@ -135,8 +135,7 @@ def main() -> None:
         for key, r in cross.items():
             print(key + ": " + " ".join(f"{k} {v:.3f}" for k, v in r.items()), flush=True)
         if args.json:
-            with open(args.json, "w") as f:
-                json.dump(cross, f, indent=1)
+            emit_json(cross, args.json, overwrite=True)
         return
     sets, out = None, {}
     for path in args.checkpoints:
@@ -149,8 +148,7 @@ def main() -> None:
             f"median err^2 / var {r['median_err2_over_var']:.3g} alpha-1 p50 {r['alpha_m1_p50']:.3g} "
             f"p99 {r['alpha_m1_p99']:.3g} Spearman nu {r['spearman_nu']:.3f}" for k, r in res.items()), flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        emit_json(out, args.json, overwrite=True)
     if args.guard:
         fails = uncertainty_guard(out[args.checkpoints[0]], out[args.checkpoints[1]])
         print("guard: " + ("PASS" if not fails else "FAIL: " + "; ".join(fails)))

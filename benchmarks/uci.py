@@ -35,6 +35,7 @@ import torch
 
 from stereo_unc import mogel
 from stereo_unc.errors import DatasetError, OptionError
+from stereo_unc.io.atomic import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "uci"
@@ -374,12 +375,12 @@ def main(argv: list[str] | None = None) -> int:
         res["datasets"][name]["paper"] = PAPER[name]
         res["wall_s"] = time.time() - t0
         args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "uci.json").write_text(json.dumps(res, indent=1))
-        (args.out / "uci.md").write_text(render_markdown(res))
+        atomic_write_text((args.out / "uci.json"), json.dumps(res, indent=1), overwrite=True)
+        atomic_write_text((args.out / "uci.md"), render_markdown(res), overwrite=True)
     res["wall_s"] = time.time() - t0
-    (args.out / "uci.json").write_text(json.dumps(res, indent=1))
+    atomic_write_text((args.out / "uci.json"), json.dumps(res, indent=1), overwrite=True)
     md = render_markdown(res)
-    (args.out / "uci.md").write_text(md)
+    atomic_write_text((args.out / "uci.md"), md, overwrite=True)
     print(md)
     log(f"wrote {args.out / 'uci.md'} and uci.json")
     return 0
