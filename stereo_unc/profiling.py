@@ -66,7 +66,7 @@ STAGES: dict[str, tuple[tuple[str, str], ...]] = {
              ("transformer", "transformer"), ("regression/OT", "regression_head"),
              ("CAL", "regression_head.cal"), ("MoG heads", "mog_head")),
     "hybrid": (("coarse matching", "coarse"), ("refine U-Net", "refine"), ("MoG heads", "refine.mog_head"),
-               ("uncertainty U-Net", "unc")),
+               ("uncertainty U-Net", "unc"), ("MoG heads (in the uncertainty U-Net)", "unc.mog_head")),
 }
 #: the part of the network in no stage module
 RESIDUAL_STAGE = {
