@@ -33,8 +33,10 @@ def test_rows_for_budget():
                                    {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
                                     "border_features": True},
                                    {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
-                                    "border_features": True, "head_full": True}],
-                         ids=["first", "fill", "border", "head"])
+                                    "border_features": True, "head_full": True},
+                                   {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
+                                    "border_features": True, "unc_branch": True}],
+                         ids=["first", "fill", "border", "head", "unc"])
 def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path, extra):
     import torch
 
@@ -44,9 +46,12 @@ def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path, extra):
 
     torch.manual_seed(0)
     model = create_model("hybrid-sgbm", {"K": 3, "width": 8, "levels": 3, **extra})
-    torch.nn.init.normal_(model.refine.res_head.weight, std=0.5)  # a residual that depends on context
+    torch.nn.init.normal_(model.refine.res_head.weight, std=1.0 if extra.get("unc_branch") else 0.5)  # a residual
+    # that depends on context (the branch's modules take other random draws, so the refinement's features differ)
     if model.head is not None:
         torch.nn.init.normal_(model.head.net[-1].weight, std=0.1)
+    if model.unc is not None:
+        torch.nn.init.normal_(model.unc.mog_head[1].weight, std=0.1)
     save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": model_config(model),
                  "state_dict": model.state_dict()}, tmp_path / "m.pt")
     s = render_pair(5, SynthConfig(height=224, width=160, max_disp=24.0))

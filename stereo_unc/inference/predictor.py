@@ -110,6 +110,19 @@ class Predictor:
         return self.loaded.name
 
     @property
+    def tile_overlap(self) -> int:
+        """Rows of context computed on each side of a band when tiling (stereo_unc.inference.tiling). The hybrid
+        models' U-Net reaches 1/16 resolution, so its context is wide: on Motorcycle-Q in bands of 128 rows, 48
+        rows of overlap left a largest disparity difference of 5.2 px to the untiled result, 144 rows 1.0 px. A
+        separate uncertainty U-Net (``unc_branch``) reads the refinement's output, so its context adds to the
+        refinement's (192 rows: 0.8 px, epistemic within 22 % on 99 % of pixels). STTR: the default."""
+        from stereo_unc.inference.tiling import DEFAULT_OVERLAP
+
+        if self.family != "hybrid":
+            return DEFAULT_OVERLAP
+        return 192 if getattr(self.model.cfg, "unc_branch", False) else 144
+
+    @property
     def has_sgbm_prior(self) -> bool:
         """Whether the model takes a classical SGBM prior as input (hybrid-sgbm family)."""
         return self.family == "hybrid" and getattr(self.model.cfg, "prior", None) == "sgbm"
@@ -303,19 +316,22 @@ class Predictor:
         meta: dict[str, Any] = {}
         band_sums: list[dict[str, np.ndarray]] = []
         if tile_rows and tile_rows < h:
-            from stereo_unc.inference.tiling import DEFAULT_OVERLAP, plan_bands, run_bands
+            from stereo_unc.inference.tiling import plan_bands, run_bands
 
-            bands = {(b.y0, b.y1): b for b in plan_bands(h, tile_rows)}
+            ov = self.tile_overlap
+            plan = plan_bands(h, tile_rows, ov)
+            order = iter(plan)  # run_bands visits the same plan in order (two bands may share an extent)
 
             def band(y0: int, y1: int) -> dict[str, np.ndarray]:
                 pr = None if prior is None else (prior[0][..., y0:y1, :], prior[1][..., y0:y1, :])
-                b = bands[(y0, y1)]
+                b = next(order)
+                assert (b.y0, b.y1) == (y0, y1)
                 band_sums.append({})
                 return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr,
                                        (b.c0 - y0, b.c1 - y0), keep_params, band_sums[-1])
 
-            maps = run_bands(band, h, tile_rows, discrete=("components", "_raw"))
-            meta["tiling"] = {"bands": len(bands), "core_rows": tile_rows, "overlap": DEFAULT_OVERLAP,
+            maps = run_bands(band, h, tile_rows, overlap=ov, discrete=("components", "_raw"))
+            meta["tiling"] = {"bands": len(plan), "core_rows": tile_rows, "overlap": ov,
                               "method": "full-width horizontal bands, linear blend over the overlap"}
         else:
             band_sums.append({})

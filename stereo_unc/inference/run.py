@@ -211,17 +211,18 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     def need(width: int, height: int) -> int:
         return estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
 
+    ctx = 2 * predictor.tile_overlap if predictor.model is not None else 0
     if opts.tile:
-        if need(w, min(h, opts.tile + 96)) > limit:
+        if need(w, min(h, opts.tile + ctx)) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}): a band of {opts.tile} rows needs about "
-                                f"{_gb(need(w, opts.tile + 96))}, more than the {_gb(limit)} allowed ({src})")
+                                f"{_gb(need(w, opts.tile + ctx))}, more than the {_gb(limit)} allowed ({src})")
         return opts.tile
     if predictor.model is None:  # SGBM: no tiling, refuse if it cannot fit
         if need(w, h) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}) needs about {_gb(need(w, h))} of memory, more than the "
                                 f"{_gb(limit)} allowed ({src}); use --scale < 1 or a smaller image")
         return None
-    rows = rows_for_budget(w, h, need, limit)
+    rows = rows_for_budget(w, h, need, limit, overlap=predictor.tile_overlap)
     if rows is None:
         raise ResourceError(f"{left_path} ({w}x{h}) does not fit in {_gb(limit)} ({src}) even in bands of 64 rows; "
                             "use --scale < 1 or raise --max-memory")
