@@ -76,3 +76,35 @@ def test_sgbm_ignores_tiling(rows, small_pair):
     a = p.predict(left, right, max_disp=32)
     b = p.predict(left, right, max_disp=32, tile_rows=rows)
     assert np.array_equal(a.disparity, b.disparity)
+
+
+def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch):
+    """check_memory: bands with the model's context when they fit; less context (never below the default)
+    rather than a refusal when only a smaller overlap fits; the plan reaches the predictor's bands."""
+    import cv2
+    import torch
+
+    from stereo_unc.inference import run
+    from stereo_unc.inference.tiling import DEFAULT_OVERLAP
+    from stereo_unc.models.registry import create_model, model_config
+    from stereo_unc.training.checkpoint import FORMAT, save_atomic
+
+    model = create_model("hybrid-sgbm", {"K": 3, "width": 8, "levels": 3, "unc_branch": True})
+    save_atomic({"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": model_config(model),
+                 "state_dict": model.state_dict()}, tmp_path / "m.pt")
+    p = Predictor(str(tmp_path / "m.pt"))
+    assert p.tile_overlap == 192
+    img = tmp_path / "l.png"
+    cv2.imwrite(str(img), np.zeros((1000, 100, 3), np.uint8))
+    monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)  # 1 kB per pixel
+    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=100 * 600 * 1000 / 2**30)  # 600-row bands fit
+    plan = run.check_memory(p, img, opts)
+    assert plan is not None and plan.overlap == 192 and plan.rows + 2 * 192 <= 600
+    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=100 * 400 * 1000 / 2**30)  # 400 rows: 192 too wide
+    plan = run.check_memory(p, img, opts)
+    assert plan is not None and DEFAULT_OVERLAP <= plan.overlap < 192 and plan.rows >= 64
+    assert plan.rows + 2 * plan.overlap <= 400
+    left = np.random.default_rng(0).integers(0, 255, (1000, 100, 3), dtype=np.uint8)
+    with torch.no_grad():
+        pred = p.predict(left, left, max_disp=16, tile_rows=plan.rows, tile_overlap=plan.overlap)
+    assert pred.meta["tiling"]["overlap"] == plan.overlap

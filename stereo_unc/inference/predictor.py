@@ -165,11 +165,13 @@ class Predictor:
             return api.forward(self.model, left_t, right_t, **kw)
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
-                keep_params: bool = False, tile_rows: int | None = None) -> Prediction:
+                keep_params: bool = False, tile_rows: int | None = None,
+                tile_overlap: int | None = None) -> Prediction:
         """Disparity and uncertainty for one pair (uint8 RGB [H,W,3]).
 
-        ``tile_rows``: run the network on full-width bands of this many rows (plus overlap) and blend them
-        (stereo_unc.inference.tiling), to bound memory on large images."""
+        ``tile_rows``: run the network on full-width bands of this many rows (plus ``tile_overlap`` rows of
+        context on each side, default :attr:`tile_overlap`) and blend them (stereo_unc.inference.tiling), to
+        bound memory on large images."""
         self._check(left, right)
         if not (0.05 <= scale <= 1.0):
             raise OptionError(f"--scale must be in [0.05, 1], got {scale}")
@@ -186,7 +188,7 @@ class Predictor:
         t = time.perf_counter()
         md = self._range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
-        pred = self._run(left, right, md, keep_params, timings, tile_rows)
+        pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap)
         if scale != 1.0:
             pred = _upscale(pred, W, H, sx)
         timings["total"] = time.perf_counter() - t_all
@@ -294,7 +296,8 @@ class Predictor:
 
     def _run(self, left: np.ndarray, right: np.ndarray, md: int, keep_params: bool,
              timings: dict[str, float], tile_rows: int | None = None,
-             batched: tuple[dict[str, torch.Tensor], int] | None = None) -> Prediction:
+             batched: tuple[dict[str, torch.Tensor], int] | None = None,
+             tile_overlap: int | None = None) -> Prediction:
         t = time.perf_counter()
         if batched is not None:  # predict_many already ran the network on the whole batch
             band_sums: list[dict[str, np.ndarray]] = [{}]
@@ -318,7 +321,7 @@ class Predictor:
         if tile_rows and tile_rows < h:
             from stereo_unc.inference.tiling import plan_bands, run_bands
 
-            ov = self.tile_overlap
+            ov = self.tile_overlap if tile_overlap is None else tile_overlap
             plan = plan_bands(h, tile_rows, ov)
             order = iter(plan)  # run_bands visits the same plan in order (two bands may share an extent)
 

@@ -18,6 +18,7 @@ import numpy as np
 from stereo_unc import __version__
 from stereo_unc.errors import InvalidInputError, OptionError, ResourceError, SizeMismatchError, StereoUncError
 from stereo_unc.inference.predictor import MIN_SIZE, Prediction, Predictor
+from stereo_unc.inference.tiling import TilePlan
 from stereo_unc.io.calib import Calib, read_calib
 from stereo_unc.io.images import read_pair
 from stereo_unc.io.writers import PairOutputs, outputs_complete, plan_outputs, sidecar_path, write_pair_outputs
@@ -188,14 +189,14 @@ def memory_limit(max_memory_gb: float | None = None, device: str = "cpu") -> tup
 DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STEREO_UNC_MAX_MEMORY_GB is given
 
 
-def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) -> int | None:
+def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) -> TilePlan | None:
     """Decide how to fit a pair in memory, from the image header only (a huge image is never decoded first).
 
     Returns None when the whole image fits, else the band height for tiling (stereo_unc.inference.tiling);
     ``--tile N`` forces N. Refuses (:class:`ResourceError`, exit 8) when even the smallest band does not fit
     the limit (``--max-memory``, else $STEREO_UNC_MAX_MEMORY_GB, else the smaller of 4 GB and the memory
     available now)."""
-    from stereo_unc.inference.tiling import rows_for_budget
+    from stereo_unc.inference.tiling import DEFAULT_OVERLAP, rows_for_budget
 
     try:
         w, h = image_size(left_path)
@@ -211,22 +212,28 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     def need(width: int, height: int) -> int:
         return estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
 
-    ctx = 2 * predictor.tile_overlap if predictor.model is not None else 0
+    ov = predictor.tile_overlap if predictor.model is not None else 0
     if opts.tile:
-        if need(w, min(h, opts.tile + ctx)) > limit:
+        if need(w, min(h, opts.tile + 2 * ov)) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}): a band of {opts.tile} rows needs about "
-                                f"{_gb(need(w, opts.tile + ctx))}, more than the {_gb(limit)} allowed ({src})")
-        return opts.tile
+                                f"{_gb(need(w, opts.tile + 2 * ov))}, more than the {_gb(limit)} allowed ({src})")
+        return TilePlan(opts.tile, ov)
     if predictor.model is None:  # SGBM: no tiling, refuse if it cannot fit
         if need(w, h) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}) needs about {_gb(need(w, h))} of memory, more than the "
                                 f"{_gb(limit)} allowed ({src}); use --scale < 1 or a smaller image")
         return None
-    rows = rows_for_budget(w, h, need, limit, overlap=predictor.tile_overlap)
+    # the model's overlap, else less context (down to the default) rather than a refusal
+    rows = None
+    for o in sorted({ov, *(x for x in (144, 96, DEFAULT_OVERLAP) if x < ov)}, reverse=True):
+        rows = rows_for_budget(w, h, need, limit, overlap=o)
+        if rows is not None:
+            ov = o
+            break
     if rows is None:
         raise ResourceError(f"{left_path} ({w}x{h}) does not fit in {_gb(limit)} ({src}) even in bands of 64 rows; "
                             "use --scale < 1 or raise --max-memory")
-    return None if rows >= h else rows
+    return None if rows >= h else TilePlan(rows, ov)
 
 
 def _gb(n: int) -> str:
@@ -284,15 +291,15 @@ def _depth(disp: np.ndarray, opts: PredictOptions, shape: tuple[int, int]) -> tu
 
 
 def load_pair(predictor: Predictor, left_path: Path, right_path: Path,
-              opts: PredictOptions) -> tuple[np.ndarray, np.ndarray, int | None, float]:
-    """Memory plan (from the header), decode, size check: (left, right, tile_rows, seconds)."""
+              opts: PredictOptions) -> tuple[np.ndarray, np.ndarray, TilePlan | None, float]:
+    """Memory plan (from the header), decode, size check: (left, right, tile plan, seconds)."""
     t0 = time.perf_counter()
-    tile_rows = check_memory(predictor, left_path, opts)
+    tile = check_memory(predictor, left_path, opts)
     left, right = read_pair(left_path, right_path)
     if min(left.shape[:2]) < MIN_SIZE:
         raise InvalidInputError(f"image {left_path} is {left.shape[1]}x{left.shape[0]}: too small, at least "
                                 f"{MIN_SIZE}x{MIN_SIZE} pixels needed")
-    return left, right, tile_rows, time.perf_counter() - t0
+    return left, right, tile, time.perf_counter() - t0
 
 
 def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: str,
@@ -301,8 +308,9 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     """Predict one pair and write its outputs; returns the sidecar record. ``done``: (left, right, prediction,
     read seconds) already computed by a batch."""
     if done is None:
-        left, right, tile_rows, t_read = load_pair(predictor, left_path, right_path, opts)
-        pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale, tile_rows=tile_rows)
+        left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
+        pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
+                                 tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)
@@ -405,8 +413,8 @@ def _predict_chunk(predictor: Predictor, chunk: list[tuple[tuple[Path, Path], st
     if len(todo) > 1 and opts.scale == 1.0:
         for i, lp, rp, _, po in todo:
             try:
-                left, right, tile_rows, t_read = load_pair(predictor, lp, rp, po)
-                if tile_rows is None:
+                left, right, tile, t_read = load_pair(predictor, lp, rp, po)
+                if tile is None:
                     loaded[i] = (left, right, t_read)
             except (StereoUncError, MemoryError) as e:
                 if opts.fail_fast:

@@ -18,6 +18,14 @@ DEFAULT_OVERLAP = 48
 
 
 @dataclass(frozen=True)
+class TilePlan:
+    """How to tile one image: bands of ``rows`` core rows with ``overlap`` rows of context on each side."""
+
+    rows: int
+    overlap: int
+
+
+@dataclass(frozen=True)
 class Band:
     y0: int  # first row computed
     y1: int  # one past the last row computed
