@@ -17,7 +17,7 @@ def test_bands_cover_every_row_once_by_core():
 def test_blend_of_a_smooth_map_is_exact():
     h = 200
     full = np.linspace(0, 1, h)[:, None] * np.ones((1, 7))
-    out = run_bands(lambda y0, y1: {"x": full[y0:y1]}, h, 48, overlap=16)
+    out = run_bands(lambda b: {"x": full[b.y0:b.y1]}, h, 48, overlap=16)
     assert np.allclose(out["x"], full, atol=1e-6)
 
 

@@ -319,22 +319,19 @@ class Predictor:
         meta: dict[str, Any] = {}
         band_sums: list[dict[str, np.ndarray]] = []
         if tile_rows and tile_rows < h:
-            from stereo_unc.inference.tiling import plan_bands, run_bands
+            from stereo_unc.inference.tiling import Band, run_bands
 
             ov = self.tile_overlap if tile_overlap is None else tile_overlap
-            plan = plan_bands(h, tile_rows, ov)
-            order = iter(plan)  # run_bands visits the same plan in order (two bands may share an extent)
 
-            def band(y0: int, y1: int) -> dict[str, np.ndarray]:
+            def band(b: Band) -> dict[str, np.ndarray]:
+                y0, y1 = b.y0, b.y1
                 pr = None if prior is None else (prior[0][..., y0:y1, :], prior[1][..., y0:y1, :])
-                b = next(order)
-                assert (b.y0, b.y1) == (y0, y1)
                 band_sums.append({})
                 return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr,
                                        (b.c0 - y0, b.c1 - y0), keep_params, band_sums[-1])
 
             maps = run_bands(band, h, tile_rows, overlap=ov, discrete=("components", "_raw"))
-            meta["tiling"] = {"bands": len(plan), "core_rows": tile_rows, "overlap": ov,
+            meta["tiling"] = {"bands": len(band_sums), "core_rows": tile_rows, "overlap": ov,
                               "method": "full-width horizontal bands, linear blend over the overlap"}
         else:
             band_sums.append({})

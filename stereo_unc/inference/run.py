@@ -223,9 +223,9 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
             raise ResourceError(f"{left_path} ({w}x{h}) needs about {_gb(need(w, h))} of memory, more than the "
                                 f"{_gb(limit)} allowed ({src}); use --scale < 1 or a smaller image")
         return None
-    # the model's overlap, else less context (down to the default) rather than a refusal
+    # the model's overlap, else less context (in steps of the default, down to it) rather than a refusal
     rows = None
-    for o in sorted({ov, *(x for x in (144, 96, DEFAULT_OVERLAP) if x < ov)}, reverse=True):
+    for o in range(ov, DEFAULT_OVERLAP - 1, -DEFAULT_OVERLAP):
         rows = rows_for_budget(w, h, need, limit, overlap=o)
         if rows is not None:
             ov = o

@@ -57,16 +57,16 @@ def _weights(b: Band, height: int, overlap: int) -> np.ndarray:
     return w
 
 
-def run_bands(fn: Callable[[int, int], dict[str, np.ndarray]], height: int, rows: int,
+def run_bands(fn: Callable[[Band], dict[str, np.ndarray]], height: int, rows: int,
               overlap: int = DEFAULT_OVERLAP, discrete: tuple[str, ...] = ("components",)) -> dict[str, np.ndarray]:
-    """Call ``fn(y0, y1)`` for each band (it returns maps of ``y1 - y0`` rows, any trailing shape) and blend
-    them into full-height maps."""
+    """Call ``fn(band)`` for each :class:`Band` (it returns maps of ``band.y1 - band.y0`` rows, any trailing
+    shape) and blend them into full-height maps."""
     bands = plan_bands(height, rows, overlap)
     acc: dict[str, np.ndarray] = {}
     wsum = np.zeros(height)
     best_w = np.full(height, -1.0)
     for b in bands:
-        maps = fn(b.y0, b.y1)
+        maps = fn(b)
         w = _weights(b, height, overlap)
         sl = slice(b.y0, b.y1)
         take = w > best_w[sl]

@@ -303,19 +303,19 @@ class HybridStereo(nn.Module):
             b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
             delta = torch.where(valid > 0.5, b_t, b_h)
         gamma = (d0 + delta).clamp(min=0.0)
-        if self.unc is not None:
+        if self.unc is not None or self.head is not None:
+            # matching evidence at the answer: census cost around gamma and the size of the residual
             g = gamma.detach()
-            extra = torch.cat([local_cost(bl, br, g, self.offsets), torch.tanh((g - d0.detach()) / 4.0)], 1)
+            at_gamma = torch.cat([local_cost(bl, br, g, self.offsets), torch.tanh((g - d0.detach()) / 4.0)], 1)
+        if self.unc is not None:
+            extra = at_gamma
             if ph or pw:
                 extra = F.pad(extra, (0, pw, 0, ph), mode="replicate")
             mog = self.unc(torch.cat([x, extra], 1))[1]
         assert mog is not None
         mog = mog[..., :h, :w]
         if self.head is not None:
-            g = gamma.detach()
-            cost_g = local_cost(bl, br, g, self.offsets)
-            hin = torch.cat([x[..., :h, :w], f0[..., :h, :w], cost_g, torch.tanh((g - d0.detach()) / 4.0)], 1)
-            mog = mog + self.head(hin)
+            mog = mog + self.head(torch.cat([x[..., :h, :w], f0[..., :h, :w], at_gamma], 1))
         if self.cfg.alpha_min != 1.0:
             k = self.cfg.K
             mog = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
