@@ -35,8 +35,10 @@ def test_rows_for_budget():
                                    {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
                                     "border_features": True, "head_full": True},
                                    {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
-                                    "border_features": True, "unc_branch": True}],
-                         ids=["first", "fill", "border", "head", "unc"])
+                                    "border_features": True, "unc_branch": True},
+                                   {"sgbm_pad": True, "pad_untrusted": True, "fill_features": True,
+                                    "border_features": True, "unc_branch": True, "unc_curve": True}],
+                         ids=["first", "fill", "border", "head", "unc", "curve"])
 def test_tiled_equals_untiled_within_tenth_of_a_pixel(tmp_path, extra):
     import torch
 

@@ -37,18 +37,19 @@ def _saved_source(tmp_path: Path) -> tuple[HybridStereo, str]:
     return src, str(tmp_path / "src.pt")
 
 
-def _branch_from(path: str) -> HybridStereo:
+def _branch_from(path: str, curve: bool = False) -> HybridStereo:
     torch.manual_seed(7)
-    m = HybridStereo(HybridConfig(**CFG, unc_branch=True)).eval()
+    m = HybridStereo(HybridConfig(**CFG, unc_branch=True, unc_curve=curve)).eval()
     load_state_into(m, path, copy=tomllib.loads(RECIPE.read_text())["init"]["copy"])
     return m
 
 
-def test_branch_copied_from_source_reproduces_it_exactly(tmp_path):
+@pytest.mark.parametrize("curve", [False, True], ids=["window", "curve"])
+def test_branch_copied_from_source_reproduces_it_exactly(tmp_path, curve):
     src, path = _saved_source(tmp_path)
-    m = _branch_from(path)
+    m = _branch_from(path, curve)
     assert m.refine.mog_head is None and m.unc is not None and m.unc.res_head is None
-    assert m.unc.in_channels == src.refine.in_channels + 2 * src.cfg.radius + 2
+    assert m.unc.in_channels == src.refine.in_channels + 2 * src.cfg.radius + 2 + (3 if curve else 0)
     x = _inputs()
     with torch.no_grad():
         a, b = src(*x), m(*x)

@@ -102,7 +102,8 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
     - hybrid: the full-resolution refinement input, census bits, the local cost and the U-Net features
       (``4 * (150 + 8 * width)`` bytes per pixel), the MoG-EL parameters and moments (``4 * 24 * K``),
       SGBM's path buffers (``16 * D`` per image column) and, for the census / learned priors, the
-      1/4-resolution cost volume (``4 * 4 * agg_channels * D / 4 / 16`` per pixel);
+      1/4-resolution cost volume (``4 * 4 * agg_channels * D / 4 / 16`` per pixel); with ``unc_curve`` the
+      half-resolution census bits (``4 * 16`` per pixel) and eight 16 MB row chunks of the cost curve;
     - STTR: full-resolution tokenizer features (``4 * 3 * up_dim``) and the epipolar attention,
       ``4 * 3 * nheads * (W / s)^2 * (H / s)``.
 
@@ -126,6 +127,8 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
         total += 4 * (150 + 8 * width_c) * px + 4 * 24 * k * px + 16 * d * w
         if getattr(cfg, "prior", "sgbm") != "sgbm":
             total += 4 * 4 * int(getattr(cfg, "agg_channels", 16)) * (d / 4) * px / 16
+        if getattr(cfg, "unc_curve", False):  # half-resolution census bits + the row chunks of the cost curve
+            total += 4 * 16 * px + 8 * (16 << 20)
         return int(total)
     s = int(predictor.downsample or getattr(cfg, "downsample", 3) or 3)
     up = int(getattr(cfg, "up_dim", None) or getattr(cfg, "channel_dim", 128))

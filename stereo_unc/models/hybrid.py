@@ -25,6 +25,7 @@ from stereo_unc import mogel
 from stereo_unc.models.matching import (
     census_bits,
     census_volume,
+    cost_curve_features,
     groupwise_correlation_volume,
     local_cost,
     to_grey,
@@ -82,6 +83,11 @@ class HybridConfig:
     # ["refine->unc"]`` starts the branch as a copy of a source's U-Net and MoG head (new inputs at zero), so
     # it starts exactly at the source's uncertainty.
     unc_branch: bool = False
+    # With unc_branch: three more branch inputs from the whole census cost curve at 1/2 resolution
+    # (stereo_unc.models.matching.cost_curve_features): the cost at gamma, gamma's margin over the best
+    # competing match >= 4 px away, and how flat the curve is. The window around gamma cannot see a competing
+    # match further away (repetitive texture) or a curve that is flat everywhere (no texture).
+    unc_curve: bool = False
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
     # synthetic pixels below 1 + 6e-6), so their variances are ~1e6 times the squared Student-t scale.
@@ -246,7 +252,10 @@ class HybridStereo(nn.Module):
         self.coarse = CoarseMatcher(cfg) if cfg.prior != "sgbm" else None
         ncost = 2 * cfg.radius + 1
         self.refine = RefineUNet(cfg, mog=not cfg.unc_branch)
-        self.unc = RefineUNet(cfg, extra_in=ncost + 1, residual=False) if cfg.unc_branch else None
+        if cfg.unc_curve and not cfg.unc_branch:
+            raise ValueError("unc_curve adds inputs to the uncertainty U-Net: it needs unc_branch")
+        extra = ncost + 1 + (3 if cfg.unc_curve else 0)
+        self.unc = RefineUNet(cfg, extra_in=extra, residual=False) if cfg.unc_branch else None
         self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
                      if cfg.head_full else None)
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)
@@ -277,7 +286,8 @@ class HybridStereo(nn.Module):
             valid = torch.ones_like(d0)
         d0 = d0.clamp(min=0.0)
         r = self.cfg.census_radius
-        bits = census_bits(to_grey(torch.cat([left, right], 0)), r)
+        grey = to_grey(torch.cat([left, right], 0))
+        bits = census_bits(grey, r)
         bl, br = bits.chunk(2, 0)
         cost = local_cost(bl, br, d0.detach(), self.offsets)
         parts = [(left - self.mean) / self.std, torch.log1p(d0.detach()) / 4.0, valid, cost]
@@ -309,6 +319,9 @@ class HybridStereo(nn.Module):
             at_gamma = torch.cat([local_cost(bl, br, g, self.offsets), torch.tanh((g - d0.detach()) / 4.0)], 1)
         if self.unc is not None:
             extra = at_gamma
+            if self.cfg.unc_curve:
+                gl, gr = grey.chunk(2, 0)
+                extra = torch.cat([extra, cost_curve_features(gl, gr, g, max_disp, r)], 1)
             if ph or pw:
                 extra = F.pad(extra, (0, pw, 0, ph), mode="replicate")
             mog = self.unc(torch.cat([x, extra], 1))[1]

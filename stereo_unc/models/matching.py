@@ -95,3 +95,67 @@ def groupwise_correlation_volume(fl: torch.Tensor, fr: torch.Tensor, levels: int
     for d in range(min(levels, w)):
         vol[:, :, d, :, d:] = (g[..., d:] * gr[..., : w - d]).mean(2)
     return vol
+
+
+
+def cost_curve_features(left_grey: torch.Tensor, right_grey: torch.Tensor, disp: torch.Tensor, max_disp: int,
+                        radius: int = 2, exclude: float = 2.0, chunk_bytes: int = 16 << 20) -> torch.Tensor:
+    """Classical confidence measures of the disparity ``disp`` from the whole census cost curve, [N,3,H,W].
+
+    The pair is averaged down to 1/2 resolution and matched there at every integer disparity 0..max_disp/2 + 1
+    (one level is 2 px at the input resolution). The cost is the soft Hamming distance of the census bits of
+    :func:`census_bits`, mean over bits of ``a (1 - b) + (1 - a) b`` (the census Hamming distance for hard
+    bits), so a row's whole cost curve is one matrix product; rows are done in chunks of ``chunk_bytes``.
+    Per pixel, with ``g`` = disp / 2 at that resolution and ``c(d)`` the cost curve:
+
+    - ``c(g)``: the cost at the answer (linear in d between levels);
+    - ``min_{|d - g| >= exclude} c(d) - c(g)``: the margin of the answer over the best competing match at
+      least ``exclude`` levels away (the peak-ratio family of Hu & Mordohai's confidence measures); <= 0 where
+      another disparity matches as well (repetitive texture, or the answer is wrong);
+    - ``mean_d c(d) - min_d c(d)``: how distinctive the best match is at all (near 0 where the curve is flat:
+      textureless regions).
+
+    Matches left of the right view's first column are not candidates. Each half-resolution value covers a 2x2
+    block of the output (odd sizes are padded by replication), so row bands that start on even rows give the
+    same features as the whole image. No gradients flow (these are fixed inputs).
+    """
+    n, _, h, w = left_grey.shape
+    with torch.no_grad():
+        pad = (0, w % 2, 0, h % 2)
+        grey = F.pad(torch.cat([left_grey, right_grey], 0), pad, mode="replicate")
+        bl, br = census_bits(F.avg_pool2d(grey, 2), radius).chunk(2, 0)
+        g = F.avg_pool2d(F.pad(disp, pad, mode="replicate"), 2) / 2.0
+        c, hh, hw = bl.shape[1:]
+        levels = min(int(max_disp) // 2 + 2, hw)
+        a = bl.permute(0, 2, 3, 1).reshape(n * hh, hw, c)  # one row of bits per matrix
+        b = br.permute(0, 2, 3, 1).reshape(n * hh, hw, c)
+        g = g.reshape(n * hh, hw).clamp(0.0, levels - 1.0)
+        sa, sb = a.sum(-1), b.sum(-1)
+        lv = torch.arange(levels, dtype=g.dtype, device=g.device).view(1, -1, 1)
+        col = torch.arange(hw, device=g.device).view(1, 1, -1)
+        inside = col >= lv  # [1,L,hw]: the match x - d lies in the right view
+        count = inside.sum(1).to(g.dtype)
+        out = []
+        step = max(1, chunk_bytes // (4 * hw * max(hw, levels)))
+        for s in range(0, n * hh, step):
+            e = min(s + step, n * hh)
+            prod = torch.bmm(a[s:e], b[s:e].transpose(1, 2))  # [R, x, x'] = sum over bits a(x) b(x')
+            vol = torch.full((e - s, levels, hw), float("inf"), dtype=g.dtype, device=g.device)
+            for d in range(levels):
+                agree = torch.diagonal(prod, offset=-d, dim1=1, dim2=2)  # [R, hw-d]: x = i + d, x' = i
+                vol[:, d, d:] = (sa[s:e, d:] + sb[s:e, : hw - d] - 2.0 * agree) / c
+            gc = g[s:e].unsqueeze(1)  # [R,1,hw]
+            g0 = gc.floor().clamp(max=levels - 1.0)
+            frac = gc - g0
+            g0 = g0.long()
+            filled = torch.where(inside, vol, torch.ones_like(vol))  # cost 1 where there is no match
+            c0 = filled.gather(1, g0)
+            c1 = filled.gather(1, (g0 + 1).clamp(max=levels - 1))
+            c_g = torch.lerp(c0, c1, frac)
+            far = ((lv - gc).abs() >= exclude) & inside
+            c_alt = torch.where(far, vol, torch.full_like(vol, 1.0)).amin(1, keepdim=True)
+            c_min = vol.amin(1, keepdim=True)
+            mean = torch.where(inside, vol, torch.zeros_like(vol)).sum(1, keepdim=True) / count.view(1, 1, -1)
+            out.append(torch.cat([c_g, c_alt - c_g, mean - c_min], 1))  # [R,3,hw]
+        feats = torch.cat(out, 0).view(n, hh, 3, hw).permute(0, 2, 1, 3)
+        return F.interpolate(feats, scale_factor=2.0, mode="nearest")[..., :h, :w]
