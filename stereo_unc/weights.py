@@ -326,13 +326,31 @@ def _copy_rule(entry: str, src_state: dict[str, torch.Tensor], spec: str) -> tup
     return a, b
 
 
-def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = (), copy: Sequence[str] = ()) -> None:
+def _one_component(theirs: dict[str, torch.Tensor], own: dict[str, torch.Tensor], k: int, n: int,
+                   spec: str) -> None:
+    """``init.component = k``: every source parameter whose first axis is 4n (n components) where the model's
+    is 4 (a MoG-EL head's last layer, rows [logits, nu, alpha, beta] of each component) keeps only component k's
+    rows k, n + k, 2n + k, 3n + k, so a single-component model starts as that component of the source."""
+    if not 0 <= k < n:
+        raise WeightsError(f"init.component {k}: {spec} has components 0..{n - 1}")
+    hits = [name for name, v in theirs.items() if name in own and v.ndim >= 1 and v.shape[0] == 4 * n
+            and own[name].shape[0] == 4 and own[name].shape[1:] == v.shape[1:]]
+    if not hits:
+        raise WeightsError(f"init.component {k}: no MoG-EL head of {spec} matches a single-component head")
+    for name in hits:
+        theirs[name] = theirs[name][[k, n + k, 2 * n + k, 3 * n + k]].clone()
+
+
+def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = (), copy: Sequence[str] = (),
+                    component: int | None = None) -> None:
     """``--init-from``: copy parameters from weights ``spec`` into ``model`` where names and shapes agree, except
     names starting with a prefix in ``skip`` (``init.reset``: those keep the model's fresh initialisation). An
     entry ``NAME[a:b]`` resets only rows ``a:b`` (first axis: output channels) of parameter ``NAME``, e.g. the
     alpha outputs of a MoG-EL head whose other outputs are kept. An entry ``SRC->DST`` of ``copy``
     (``init.copy``) also offers every source parameter under module ``SRC`` to the model as ``DST`` + the rest of
     its name, e.g. ``refine->unc`` starts an uncertainty branch as a copy of the source's refinement U-Net.
+    ``component`` (``init.component``) starts a K = 1 model from one component of a K-component source's
+    MoG-EL heads (:func:`_one_component`), e.g. for a K ablation with the same warm start.
 
     A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
     ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
@@ -353,6 +371,10 @@ def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = (), copy:
     for a, b in [_copy_rule(entry, src_state, spec) for entry in copy]:
         for k in [k for k in theirs if k.startswith(a + ".")]:
             theirs[b + k[len(a):]] = theirs[k]
+    if component is not None:
+        if getattr(model, "K", None) != 1:
+            raise WeightsError(f"init.component {component}: the model being trained must have K = 1")
+        _one_component(theirs, own, component, int(getattr(src, "K", 0) or 0), spec)
     taken = {k: v for k, v in theirs.items() if k in own and own[k].shape == v.shape}
     for k, v in theirs.items():
         o = own.get(k)

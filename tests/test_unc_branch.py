@@ -89,3 +89,20 @@ def test_init_copy_errors(tmp_path):
 def test_branch_and_head_full_exclusive():
     with pytest.raises(ValueError, match="alternatives"):
         HybridStereo(HybridConfig(**CFG, unc_branch=True, head_full=True))
+
+
+def test_init_component_starts_a_k1_branch_as_one_component_of_the_source(tmp_path):
+    src, path = _saved_source(tmp_path)
+    torch.manual_seed(7)
+    m = HybridStereo(HybridConfig(**{**CFG, "K": 1}, unc_branch=True)).eval()
+    load_state_into(m, path, copy=["refine->unc"], component=2)
+    x = _inputs()
+    with torch.no_grad():
+        a, b = src(*x)["mog_raw"], m(*x)["mog_raw"]
+    assert b.shape[-1] == 5 and torch.equal(a[..., 0], b[..., 0])
+    k = src.cfg.K
+    assert torch.allclose(a[..., [1 + k + 2, 1 + 2 * k + 2, 1 + 3 * k + 2]], b[..., 2:], atol=1e-6)  # nu, alpha, beta
+    for bad, model, msg in ((3, m, "components 0..2"), (0, HybridStereo(HybridConfig(**CFG, unc_branch=True)),
+                                                        "must have K = 1")):
+        with pytest.raises(WeightsError, match=msg):
+            load_state_into(model, path, copy=["refine->unc"], component=bad)

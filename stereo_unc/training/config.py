@@ -34,7 +34,7 @@ DEFAULTS: dict[str, Any] = {
               "warmup": 100, "total_steps": 20000, "min_lr_ratio": 0.05},
     "run": {"seed": 0, "threads": 2, "ckpt_minutes": 3.0, "val_every": 250, "log_every": 10,
             "max_minutes": 0.0, "max_steps": 0, "amp": False, "device": "cpu"},
-    "init": {"from": "", "freeze": [], "reset": [], "copy": []},
+    "init": {"from": "", "freeze": [], "reset": [], "copy": [], "component": -1},
 }
 
 

@@ -128,7 +128,9 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
     elif cfg["init"]["from"]:
         from stereo_unc.weights import load_state_into
 
-        load_state_into(model, cfg["init"]["from"], list(cfg["init"]["reset"]), list(cfg["init"]["copy"]))
+        comp = int(cfg["init"]["component"])
+        load_state_into(model, cfg["init"]["from"], list(cfg["init"]["reset"]), list(cfg["init"]["copy"]),
+                        component=comp if comp >= 0 else None)
     if cfg["init"]["freeze"]:
         _freeze(model, list(cfg["init"]["freeze"]))
     if world > 1:  # identical start on every rank
