@@ -86,7 +86,9 @@ class HybridConfig:
     # With unc_branch: three more branch inputs from the whole census cost curve at 1/2 resolution
     # (stereo_unc.models.matching.cost_curve_features): the cost at gamma, gamma's margin over the best
     # competing match >= 4 px away, and how flat the curve is. The window around gamma cannot see a competing
-    # match further away (repetitive texture) or a curve that is flat everywhere (no texture).
+    # match further away (repetitive texture) or a curve that is flat everywhere (no texture). No shipped weights
+    # use it: synthetic AUSE-EPE 1-2 % lower, but slower and no better on real pairs
+    # (configs/hybrid-sgbm-unc-curve.toml).
     unc_curve: bool = False
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
