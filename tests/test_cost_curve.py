@@ -47,7 +47,7 @@ def _brute(left: torch.Tensor, right: torch.Tensor, g_full: float, max_disp: int
 
 
 def test_matches_the_definition():
-    left, right = _pair(_texture(0)[..., :, :], 6)
+    left, right = _pair(_texture(0), 6)
     left, right = left[..., :16, :40], right[..., :16, :40]
     for g in (6.0, 7.0, 30.0):
         f = cost_curve_features(left, right, _at(g, 16, 40), 24)

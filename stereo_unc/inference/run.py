@@ -128,7 +128,9 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
         if getattr(cfg, "prior", "sgbm") != "sgbm":
             total += 4 * 4 * int(getattr(cfg, "agg_channels", 16)) * (d / 4) * px / 16
         if getattr(cfg, "unc_curve", False):  # half-resolution census bits + the row chunks of the cost curve
-            total += 4 * 16 * px + 8 * (16 << 20)
+            from stereo_unc.models.matching import CURVE_CHUNK_BYTES
+
+            total += 4 * 16 * px + 8 * CURVE_CHUNK_BYTES
         return int(total)
     s = int(predictor.downsample or getattr(cfg, "downsample", 3) or 3)
     up = int(getattr(cfg, "up_dim", None) or getattr(cfg, "channel_dim", 128))

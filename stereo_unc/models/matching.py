@@ -97,9 +97,13 @@ def groupwise_correlation_volume(fl: torch.Tensor, fr: torch.Tensor, levels: int
     return vol
 
 
+# Row chunk of cost_curve_features (bytes of one chunk's matrix product); estimate_memory counts its buffers.
+CURVE_CHUNK_BYTES = 16 << 20
+
 
 def cost_curve_features(left_grey: torch.Tensor, right_grey: torch.Tensor, disp: torch.Tensor, max_disp: int,
-                        radius: int = 2, exclude: float = 2.0, chunk_bytes: int = 16 << 20) -> torch.Tensor:
+                        radius: int = 2, exclude: float = 2.0,
+                        chunk_bytes: int = CURVE_CHUNK_BYTES) -> torch.Tensor:
     """Classical confidence measures of the disparity ``disp`` from the whole census cost curve, [N,3,H,W].
 
     The pair is averaged down to 1/2 resolution and matched there at every integer disparity 0..max_disp/2 + 1
@@ -140,7 +144,7 @@ def cost_curve_features(left_grey: torch.Tensor, right_grey: torch.Tensor, disp:
         for s in range(0, n * hh, step):
             e = min(s + step, n * hh)
             prod = torch.bmm(a[s:e], b[s:e].transpose(1, 2))  # [R, x, x'] = sum over bits a(x) b(x')
-            vol = torch.full((e - s, levels, hw), float("inf"), dtype=g.dtype, device=g.device)
+            vol = torch.ones((e - s, levels, hw), dtype=g.dtype, device=g.device)  # cost 1 where there is no match
             for d in range(levels):
                 agree = torch.diagonal(prod, offset=-d, dim1=1, dim2=2)  # [R, hw-d]: x = i + d, x' = i
                 vol[:, d, d:] = (sa[s:e, d:] + sb[s:e, : hw - d] - 2.0 * agree) / c
@@ -148,12 +152,9 @@ def cost_curve_features(left_grey: torch.Tensor, right_grey: torch.Tensor, disp:
             g0 = gc.floor().clamp(max=levels - 1.0)
             frac = gc - g0
             g0 = g0.long()
-            filled = torch.where(inside, vol, torch.ones_like(vol))  # cost 1 where there is no match
-            c0 = filled.gather(1, g0)
-            c1 = filled.gather(1, (g0 + 1).clamp(max=levels - 1))
-            c_g = torch.lerp(c0, c1, frac)
-            far = ((lv - gc).abs() >= exclude) & inside
-            c_alt = torch.where(far, vol, torch.full_like(vol, 1.0)).amin(1, keepdim=True)
+            c_g = torch.lerp(vol.gather(1, g0), vol.gather(1, (g0 + 1).clamp(max=levels - 1)), frac)
+            # costs lie in [0, 1] and d = 0 always has a match, so the 1s where there is none never win a minimum
+            c_alt = torch.where((lv - gc).abs() >= exclude, vol, torch.ones_like(vol)).amin(1, keepdim=True)
             c_min = vol.amin(1, keepdim=True)
             mean = torch.where(inside, vol, torch.zeros_like(vol)).sum(1, keepdim=True) / count.view(1, 1, -1)
             out.append(torch.cat([c_g, c_alt - c_g, mean - c_min], 1))  # [R,3,hw]
