@@ -96,6 +96,44 @@ def test_spearman_subsamples_deterministically() -> None:
     assert a == pytest.approx(U.spearman(u, e), abs=0.08)
 
 
+def _smooth_field(rng: np.random.Generator, h: int, w: int, k: int) -> np.ndarray:
+    """Noise averaged over k x k cells: spatially correlated over about k pixels."""
+    coarse = rng.normal(size=(-(-h // k), -(-w // k)))
+    return np.kron(coarse, np.ones((k, k)))[:h, :w]
+
+
+def test_spearman_block_ci_exact_relation_and_mask() -> None:
+    rng = np.random.default_rng(2)
+    e = rng.random((40, 60))
+    e[:5] = np.nan  # not used
+    ci = U.spearman_block_ci(e**3, e, block=8, n_boot=50)
+    assert ci["rho"] == pytest.approx(1.0) and ci["lo"] == pytest.approx(1.0) and ci["hi"] == pytest.approx(1.0)
+    assert ci["n_blocks"] == 8 * 5  # rows 5..39 touch tiles 0..4, columns 0..59 tiles 0..7
+
+
+def test_spearman_block_ci_is_wider_than_a_pixel_bootstrap_on_correlated_maps() -> None:
+    rng = np.random.default_rng(4)
+    h, w = 96, 128
+    e = _smooth_field(rng, h, w, 16) + 0.3 * rng.normal(size=(h, w))
+    u = e + _smooth_field(rng, h, w, 16) * 1.5  # relation blurred by a correlated nuisance
+    pix = U.spearman_block_ci(u, e, block=1, n_boot=100)
+    blk = U.spearman_block_ci(u, e, block=16, n_boot=100)
+    assert pix["rho"] == blk["rho"] and pix["lo"] <= pix["rho"] <= pix["hi"] and blk["lo"] <= blk["rho"] <= blk["hi"]
+    assert blk["hi"] - blk["lo"] > 3.0 * (pix["hi"] - pix["lo"])
+
+
+def test_spearman_block_ci_covers_zero_without_relation_and_is_deterministic() -> None:
+    rng = np.random.default_rng(5)
+    e, u = _smooth_field(rng, 64, 64, 8), _smooth_field(rng, 64, 64, 8)
+    a = U.spearman_block_ci(u, e, block=8, n_boot=200, seed=1)
+    assert a["lo"] < 0.0 < a["hi"]
+    assert a == U.spearman_block_ci(u, e, block=8, n_boot=200, seed=1)
+    with pytest.raises(SizeMismatchError):
+        U.spearman_block_ci(u, e[:10])
+    with pytest.raises(InvalidInputError):
+        U.spearman_block_ci(u, e, level=1.0)
+
+
 def test_coverage_calibration_and_sharpness() -> None:
     lo, hi = np.zeros(4), np.ones(4)
     gt = np.array([0.5, 1.0, 1.5, np.inf])

@@ -20,6 +20,10 @@ Definitions (stated once, used everywhere here):
   overall bad-tau rate (the area under the ideal curve on ``[0, 1]``).
 * Spearman rank correlation between ``unc`` and ``err`` (average ranks for ties), on a deterministic random
   subsample of at most ``max_pixels`` pixels.
+* Block-bootstrap interval of that Spearman (Kuensch 1989's moving-block idea on a fixed grid): the image
+  is cut into ``block x block`` tiles, tiles holding valid pixels are drawn with replacement and the pixels of
+  the drawn tiles are pooled; the interval is the percentile interval over the resamples.  Neighbouring
+  pixels' errors are correlated, so a per-pixel bootstrap would be far too narrow for one image.
 * Coverage of an interval ``[lo, hi]``: fraction of valid pixels with ``lo <= gt <= hi``.  AUCE = mean over
   levels of ``|coverage - nominal|``.  Sharpness = mean interval width ``hi - lo``.
 """
@@ -40,6 +44,7 @@ __all__ = [
     "aurg",
     "auc_confidence",
     "spearman",
+    "spearman_block_ci",
     "coverage",
     "err2_over_var",
     "calibration_curve",
@@ -210,6 +215,52 @@ def spearman(unc: np.ndarray, err: np.ndarray, max_pixels: int = 1_000_000, seed
     if u.size < 2 or np.all(u == u[0]) or np.all(e == e[0]):
         return float("nan")
     return float(spearmanr(u, e).statistic)
+
+
+def spearman_block_ci(
+    unc: np.ndarray,
+    err: np.ndarray,
+    block: int = 32,
+    n_boot: int = 500,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Spearman's rho between ``unc`` and ``err`` (``[H, W]`` maps, non-finite = unused) with a spatial
+    block-bootstrap percentile interval (module docstring).
+
+    Returns ``rho`` (on all valid pixels, as :func:`spearman`), ``lo`` / ``hi`` (the ``level`` interval),
+    ``n_blocks`` (tiles holding valid pixels) and ``block``.  NaN entries when fewer than 2 tiles hold pixels.
+    """
+    from scipy.stats import spearmanr
+
+    u, e = np.asarray(unc, dtype=np.float64), np.asarray(err, dtype=np.float64)
+    if u.ndim != 2 or u.shape != e.shape:
+        raise SizeMismatchError(f"uncertainty {u.shape} and error {e.shape} must be the same [H, W] shape")
+    if block < 1 or n_boot < 1 or not 0.0 < level < 1.0:
+        raise InvalidInputError(f"need block >= 1, n_boot >= 1 and 0 < level < 1 (got {block}, {n_boot}, {level})")
+    m = valid_mask(e, u).reshape(u.shape)
+    ys, xs = np.nonzero(m)
+    tiles_x = -(-u.shape[1] // block)
+    tile = (ys // block) * tiles_x + xs // block
+    ids, tile = np.unique(tile, return_inverse=True)
+    out = {"rho": spearman(u, e), "lo": float("nan"), "hi": float("nan"), "n_blocks": float(ids.size),
+           "block": float(block)}
+    if ids.size < 2:
+        return out
+    uv, ev = u[ys, xs], e[ys, xs]
+    order = np.argsort(tile, kind="stable")
+    starts = np.searchsorted(tile[order], np.arange(ids.size + 1))
+    rng = np.random.default_rng(seed)
+    rhos = np.empty(n_boot)
+    for b in range(n_boot):
+        drawn = rng.integers(0, ids.size, size=ids.size)
+        idx = np.concatenate([order[starts[t]:starts[t + 1]] for t in drawn])
+        uu, ee = uv[idx], ev[idx]
+        same = np.all(uu == uu[0]) or np.all(ee == ee[0])
+        rhos[b] = np.nan if same else spearmanr(uu, ee).statistic
+    a = (1.0 - level) / 2.0
+    out["lo"], out["hi"] = (float(q) for q in np.nanquantile(rhos, [a, 1.0 - a]))
+    return out
 
 
 def err2_over_var(err: np.ndarray, var: np.ndarray) -> float:

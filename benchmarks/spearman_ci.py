@@ -1,0 +1,69 @@
+"""How precisely one real pair measures the Spearman target: spatial block-bootstrap intervals.
+
+    python benchmarks/spearman_ci.py --weights W [--weights W2 ...] --dataset kitti2015 --root DIR \
+        [--dataset middlebury2014 --root DIR] [--block 32] [--n-boot 500] [--json OUT.json]
+
+For every weights and every sample of each dataset, the pixels ``stereo-unc eval`` scores (finite GT, holes
+filled as the benchmark does, eval's default disparity range) give Spearman(uncertainty, |error|) for the total,
+epistemic and aleatoric variance, each with a percentile interval from resampling ``block x block`` tiles
+(``stereo_unc.evaluation.uncertainty_metrics.spearman_block_ci``). The point values equal eval's. A report of
+measurement precision only: nothing is chosen from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from stereo_unc.cli.common import emit_json
+from stereo_unc.evaluation.evaluate import dataset_key, default_max_disp, metric_disparity, open_samples
+from stereo_unc.evaluation.metrics import kitti_fill
+from stereo_unc.evaluation.uncertainty_metrics import spearman_block_ci
+from stereo_unc.inference.predictor import Predictor
+
+
+def sample_intervals(pred: object, gt: np.ndarray, block: int, n_boot: int) -> dict[str, dict[str, float]]:
+    """Spearman + block interval per uncertainty kind on one prediction's eval pixels."""
+    est = kitti_fill(metric_disparity(pred))
+    g = np.asarray(gt, dtype=np.float64)
+    maps = {"total": pred.aleatoric + pred.epistemic, "epistemic": pred.epistemic, "aleatoric": pred.aleatoric}
+    ok = np.isfinite(g) & np.isfinite(est)
+    for u in maps.values():
+        ok &= np.isfinite(u)
+    err = np.where(ok, np.abs(est.astype(np.float64) - g), np.nan)
+    return {k: spearman_block_ci(np.where(ok, u, np.nan), err, block=block, n_boot=n_boot) for k, u in maps.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--weights", action="append", required=True)
+    ap.add_argument("--dataset", action="append", required=True)
+    ap.add_argument("--root", action="append", required=True)
+    ap.add_argument("--block", type=int, default=32)
+    ap.add_argument("--n-boot", type=int, default=500)
+    ap.add_argument("--json", default="")
+    args = ap.parse_args()
+    if len(args.dataset) != len(args.root):
+        ap.error("give one --root per --dataset")
+    torch.set_num_threads(2)
+    out: list[dict] = []
+    for w in args.weights:
+        predictor = Predictor(w)
+        for ds, root in zip(args.dataset, args.root, strict=True):
+            key = dataset_key(ds)
+            for s in open_samples(ds, root):
+                md, _ = default_max_disp(key, s)
+                pred = predictor.predict(s.left, s.right, max_disp=md, keep_params=False)
+                res = sample_intervals(pred, s.gt, args.block, args.n_boot)
+                out.append({"weights": w, "dataset": key, "sample": s.name, **res})
+                print(f"{w} {key} {s.name} " + " | ".join(
+                    f"{k} {v['rho']:.3f} [{v['lo']:.3f}, {v['hi']:.3f}]" for k, v in res.items())
+                    + f"  ({int(res['total']['n_blocks'])} tiles of {args.block} px)", flush=True)
+    if args.json:
+        emit_json({"block": args.block, "n_boot": args.n_boot, "results": out}, args.json, overwrite=True)
+
+
+if __name__ == "__main__":
+    main()
