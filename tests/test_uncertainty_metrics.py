@@ -134,6 +134,23 @@ def test_spearman_block_ci_covers_zero_without_relation_and_is_deterministic() -
         U.spearman_block_ci(u, e, level=1.0)
 
 
+def test_spearman_block_ci_paired_difference() -> None:
+    rng = np.random.default_rng(6)
+    h, w = 64, 96
+    e = np.abs(_smooth_field(rng, h, w, 8) + 0.5 * rng.normal(size=(h, w)))
+    good = e + 0.3 * rng.normal(size=(h, w))
+    poor = e + 1.5 * rng.normal(size=(h, w))
+    same = U.spearman_block_ci(good, e, block=8, n_boot=100, ref=(good, e))
+    assert same["diff"] == 0.0 and same["diff_lo"] == 0.0 and same["diff_hi"] == 0.0
+    d = U.spearman_block_ci(good, e, block=8, n_boot=100, ref=(poor, e))
+    assert d["ref_rho"] == pytest.approx(U.spearman(poor, e))
+    assert d["diff"] == pytest.approx(d["rho"] - d["ref_rho"]) and 0.0 < d["diff_lo"] <= d["diff"] <= d["diff_hi"]
+    poor[:8] = np.nan  # pixels missing in the reference are left out of both
+    assert U.spearman_block_ci(good, e, block=8, n_boot=10, ref=(poor, e))["n_blocks"] == 7 * 12
+    with pytest.raises(SizeMismatchError):
+        U.spearman_block_ci(good, e, ref=(poor[:5], e))
+
+
 def test_coverage_calibration_and_sharpness() -> None:
     lo, hi = np.zeros(4), np.ones(4)
     gt = np.array([0.5, 1.0, 1.5, np.inf])

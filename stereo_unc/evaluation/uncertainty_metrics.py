@@ -204,14 +204,18 @@ def spearman(unc: np.ndarray, err: np.ndarray, max_pixels: int = 1_000_000, seed
     Non-finite pairs are dropped.  Above ``max_pixels`` pixels a fixed-seed random subsample of that size
     is used, so the result is deterministic.  NaN when fewer than 2 pixels or either input is constant.
     """
-    from scipy.stats import spearmanr
-
     u, e = _flat(unc, "uncertainty"), _flat(err, "error")
     m = valid_mask(e, u)
     u, e = u[m], e[m]
     if u.size > max_pixels:
         idx = np.random.default_rng(seed).choice(u.size, size=max_pixels, replace=False)
         u, e = u[idx], e[idx]
+    return _rho(u, e)
+
+
+def _rho(u: np.ndarray, e: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+
     if u.size < 2 or np.all(u == u[0]) or np.all(e == e[0]):
         return float("nan")
     return float(spearmanr(u, e).statistic)
@@ -224,42 +228,49 @@ def spearman_block_ci(
     n_boot: int = 500,
     level: float = 0.95,
     seed: int = 0,
+    ref: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, float]:
     """Spearman's rho between ``unc`` and ``err`` (``[H, W]`` maps, non-finite = unused) with a spatial
     block-bootstrap percentile interval (module docstring).
 
-    Returns ``rho`` (on all valid pixels, as :func:`spearman`), ``lo`` / ``hi`` (the ``level`` interval),
-    ``n_blocks`` (tiles holding valid pixels) and ``block``.  NaN entries when fewer than 2 tiles hold pixels.
+    Returns ``rho`` (on all valid pixels, no subsample), ``lo`` / ``hi`` (the ``level`` interval),
+    ``n_blocks`` (tiles holding valid pixels) and ``block``.  With ``ref = (unc_ref, err_ref)`` (another
+    model's maps of the same pair) only pixels valid in both are used, and ``ref_rho`` and the paired
+    difference ``diff = rho - ref_rho`` with its interval ``diff_lo`` / ``diff_hi`` (the same tiles drawn for
+    both) are added.  NaN intervals when fewer than 2 tiles hold pixels.
     """
-    from scipy.stats import spearmanr
-
     u, e = np.asarray(unc, dtype=np.float64), np.asarray(err, dtype=np.float64)
-    if u.ndim != 2 or u.shape != e.shape:
-        raise SizeMismatchError(f"uncertainty {u.shape} and error {e.shape} must be the same [H, W] shape")
+    maps = [u, e] + ([np.asarray(r, dtype=np.float64) for r in ref] if ref is not None else [])
+    if u.ndim != 2 or any(a.shape != u.shape for a in maps):
+        raise SizeMismatchError(f"uncertainty and error maps must share one [H, W] shape, got "
+                                f"{', '.join(str(a.shape) for a in maps)}")
     if block < 1 or n_boot < 1 or not 0.0 < level < 1.0:
         raise InvalidInputError(f"need block >= 1, n_boot >= 1 and 0 < level < 1 (got {block}, {n_boot}, {level})")
-    m = valid_mask(e, u).reshape(u.shape)
+    m = np.logical_and.reduce([np.isfinite(a) for a in maps])
     ys, xs = np.nonzero(m)
     tiles_x = -(-u.shape[1] // block)
-    tile = (ys // block) * tiles_x + xs // block
-    ids, tile = np.unique(tile, return_inverse=True)
-    out = {"rho": spearman(u, e), "lo": float("nan"), "hi": float("nan"), "n_blocks": float(ids.size),
+    ids, tile = np.unique((ys // block) * tiles_x + xs // block, return_inverse=True)
+    vals = [a[ys, xs] for a in maps]
+    pairs = [(vals[i], vals[i + 1]) for i in range(0, len(vals), 2)]
+    full = [_rho(pu, pe) for pu, pe in pairs]
+    out = {"rho": full[0], "lo": float("nan"), "hi": float("nan"), "n_blocks": float(ids.size),
            "block": float(block)}
+    if ref is not None:
+        out.update(ref_rho=full[1], diff=full[0] - full[1], diff_lo=float("nan"), diff_hi=float("nan"))
     if ids.size < 2:
         return out
-    uv, ev = u[ys, xs], e[ys, xs]
     order = np.argsort(tile, kind="stable")
     starts = np.searchsorted(tile[order], np.arange(ids.size + 1))
     rng = np.random.default_rng(seed)
-    rhos = np.empty(n_boot)
+    rhos = np.empty((n_boot, len(pairs)))
     for b in range(n_boot):
         drawn = rng.integers(0, ids.size, size=ids.size)
         idx = np.concatenate([order[starts[t]:starts[t + 1]] for t in drawn])
-        uu, ee = uv[idx], ev[idx]
-        same = np.all(uu == uu[0]) or np.all(ee == ee[0])
-        rhos[b] = np.nan if same else spearmanr(uu, ee).statistic
-    a = (1.0 - level) / 2.0
-    out["lo"], out["hi"] = (float(q) for q in np.nanquantile(rhos, [a, 1.0 - a]))
+        rhos[b] = [_rho(pu[idx], pe[idx]) for pu, pe in pairs]
+    q = [(1.0 - level) / 2.0, (1.0 + level) / 2.0]
+    out["lo"], out["hi"] = (float(v) for v in np.nanquantile(rhos[:, 0], q))
+    if ref is not None:
+        out["diff_lo"], out["diff_hi"] = (float(v) for v in np.nanquantile(rhos[:, 0] - rhos[:, 1], q))
     return out
 
 
