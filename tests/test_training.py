@@ -71,3 +71,52 @@ def test_torchrun_two_cpu_processes_identical_weights(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["ranks_identical"] is True
     assert _state(tmp_path / "ddp")["step"] == 2
+
+
+def test_stop_request_first_signal_flags_second_raises():
+    import signal as sig
+
+    from stereo_unc.training.loop import StopRequest
+
+    before = sig.getsignal(sig.SIGTERM)
+    with StopRequest() as stop:
+        assert not stop.stop(1, torch.device("cpu"))
+        os.kill(os.getpid(), sig.SIGTERM)
+        assert stop.stop(1, torch.device("cpu")) and stop.signum == sig.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), sig.SIGINT)
+    assert sig.getsignal(sig.SIGTERM) is before
+
+
+def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
+    import signal as sig
+    import time
+
+    run = tmp_path / "run"
+    args = [sys.executable, "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
+            "--json", str(tmp_path / "summary.json")]
+    for o in TINY + ["optim.total_steps=100000", "run.ckpt_minutes=1000"]:
+        args += ["--set", o]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    log = run / "log.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 120 and (not log.exists() or len(log.read_text().splitlines()) < 3):
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.2)
+    proc.send_signal(sig.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    lines = [x for x in err.splitlines() if "interrupted" in x]
+    assert len(lines) == 1 and "SIGTERM" in lines[0] and "resumes" in lines[0], err[-2000:]
+    last = [json.loads(x) for x in log.read_text().splitlines()][-1]["step"]
+    state = _state(run)
+    assert state["step"] == last >= 3  # saved at the step it stopped on (the periodic save never ran)
+    assert sorted(p.name for p in run.iterdir()) == ["last.pt", "log.jsonl"]  # no temporaries
+    assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] == "SIGTERM"
+    r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 6 and "exists" in r.stderr and _state(run)["step"] == last  # before training
+    args[args.index("--json") + 1] = str(tmp_path / "summary2.json")
+    r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert _state(run)["step"] == last + 1

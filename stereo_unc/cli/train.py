@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from stereo_unc.cli.common import JSON_HELP, emit_json, err_console
+from stereo_unc.cli.common import JSON_HELP, check_json_target, emit_json, err_console
 
 
 def train(
@@ -24,11 +24,14 @@ def train(
     threads: int = typer.Option(None, "--threads", help="CPU threads per process."),
     device: str = typer.Option(None, "--device", help="cpu or cuda."),
     json_path: str = typer.Option(None, "--json", help=JSON_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --json file."),
 ) -> None:
     """Train a model with the MoG-EL loss; resumes exactly from RUN_DIR/last.pt."""
     from stereo_unc.training.config import load_config
     from stereo_unc.training.loop import train as run_training
 
+    if os.environ.get("RANK", "0") == "0":
+        check_json_target(json_path, overwrite)  # refuse an existing --json before training, not after
     overrides = list(set_)
     if init_from:
         overrides.append(f'init.from="{init_from}"')
@@ -51,7 +54,12 @@ def train(
 
     summary = run_training(cfg, run_dir, command=command, log=log)
     if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
-        emit_json(summary, json_path)
+        emit_json(summary, json_path, overwrite)
+        if summary.get("interrupted"):
+            print(f"stereo-unc: interrupted ({summary['interrupted']}) at step {summary['step']}; checkpoint "
+                  f"{summary['checkpoint']} saved, the same command resumes", file=sys.stderr)
+    if summary.get("interrupted"):
+        raise SystemExit(130)  # typer.Exit(130) would add a second, generic "interrupted" line
 
 
 def register(app: typer.Typer) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable
 from datetime import datetime, timezone
@@ -48,6 +50,46 @@ def _dist_info() -> tuple[int, int, int]:
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
     return rank, world, local
+
+
+class StopRequest:
+    """While active (a ``with`` block in the main thread), SIGTERM and SIGINT do not kill training: the loop
+    finishes its step, saves a checkpoint and returns, so ``kill``, Ctrl-C or a scheduler's pre-emption signal
+    loses no work. A second signal raises ``KeyboardInterrupt`` at once (nothing more is saved). The previous
+    handlers come back on exit."""
+
+    def __init__(self) -> None:
+        self.signum = 0
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGTERM, signal.SIGINT):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __exit__(self, *exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+    def stop(self, world: int, device: torch.device) -> bool:
+        """Whether to stop now; under DDP every rank stops at the same step if any rank was signalled."""
+        if world == 1:
+            return bool(self.signum)
+        flag = torch.tensor([1.0 if self.signum else 0.0], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item())
+
+
+def _ignore_sigint(worker_id: int) -> None:
+    """Data workers ignore Ctrl-C (the terminal signals the whole process group): the main process decides
+    when to stop (StopRequest) and shuts them down."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _uses_sgbm(model_name: str, model_cfg: dict[str, Any]) -> bool:
@@ -154,7 +196,8 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
     workers = int(cfg["data"]["workers"])
     loader = DataLoader(dataset, batch_size=batch, sampler=StepSampler(start_step, batch, rank, world),
                         num_workers=workers, collate_fn=collate, persistent_workers=workers > 0,
-                        prefetch_factor=2 if workers > 0 else None)
+                        prefetch_factor=2 if workers > 0 else None,
+                        worker_init_fn=_ignore_sigint if workers > 0 else None)
     val = validation_batches(cfg, with_sgbm) if rank == 0 and int(cfg["data"]["val_size"]) > 0 else []
     max_disp = int(cfg["data"]["max_disp"])
     total = int(optim["total_steps"])
@@ -188,41 +231,45 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
     if rank == 0:
         log(f"training {name} from step {start_step} to {stop_at} on {world} process(es), K={K}, "
             f"run dir {run_dir}")
-    while step < stop_at and time.time() < deadline:
-        b = {k: v.to(device) for k, v in next(it).items()}
-        out = api.forward(net, b["left"], b["right"], prior_disp=b.get("prior_disp"),
-                          prior_valid=b.get("prior_valid"), max_disp=max_disp) if world == 1 else \
-            net(b["left"], b["right"], prior_disp=b.get("prior_disp"), prior_valid=b.get("prior_valid"),
-                max_disp=max_disp)
-        terms = compute_losses(out, b, cfg["loss"], K, seed * 1_000_003 + step * 131 + rank)
-        opt.zero_grad(set_to_none=True)
-        terms["total"].backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(params, float(optim["grad_clip"]))
-        opt.step()
-        sched.step()
-        step += 1
-        n_log += batch * world
-        if rank == 0 and (step % int(run["log_every"]) == 0 or step == stop_at):
-            dt = time.time() - t_log
-            rec = {"kind": "train", "step": step, "time": time.time(), "lr": sched.get_last_lr()[0],
-                   "samples_per_s": n_log / max(dt, 1e-9), "grad_norm": float(gnorm)}
-            for k, v in terms.items():
-                v = v.detach()
-                rec[k] = v.tolist() if v.ndim else float(v)
-            write(rec)
-            t_log, n_log = time.time(), 0
-        if val and (step % int(run["val_every"]) == 0):
-            last_val = validate(model, val, K, device, max_disp)
-            write({"kind": "val", "step": step, "time": time.time(), **last_val})
-            log(f"step {step}: val " + ", ".join(f"{k} {v:.3f}" for k, v in last_val.items()))
-        if time.time() - last_ckpt > 60 * float(run["ckpt_minutes"]):
-            save(step)
-            last_ckpt = time.time()
-    save(step)
-    if val and not last_val:
+    stop = StopRequest()
+    with stop:
+        while step < stop_at and time.time() < deadline and not stop.stop(world, device):
+            b = {k: v.to(device) for k, v in next(it).items()}
+            out = api.forward(net, b["left"], b["right"], prior_disp=b.get("prior_disp"),
+                              prior_valid=b.get("prior_valid"), max_disp=max_disp) if world == 1 else \
+                net(b["left"], b["right"], prior_disp=b.get("prior_disp"), prior_valid=b.get("prior_valid"),
+                    max_disp=max_disp)
+            terms = compute_losses(out, b, cfg["loss"], K, seed * 1_000_003 + step * 131 + rank)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, float(optim["grad_clip"]))
+            opt.step()
+            sched.step()
+            step += 1
+            n_log += batch * world
+            if rank == 0 and (step % int(run["log_every"]) == 0 or step == stop_at):
+                dt = time.time() - t_log
+                rec = {"kind": "train", "step": step, "time": time.time(), "lr": sched.get_last_lr()[0],
+                       "samples_per_s": n_log / max(dt, 1e-9), "grad_norm": float(gnorm)}
+                for k, v in terms.items():
+                    v = v.detach()
+                    rec[k] = v.tolist() if v.ndim else float(v)
+                write(rec)
+                t_log, n_log = time.time(), 0
+            if val and (step % int(run["val_every"]) == 0):
+                last_val = validate(model, val, K, device, max_disp)
+                write({"kind": "val", "step": step, "time": time.time(), **last_val})
+                log(f"step {step}: val " + ", ".join(f"{k} {v:.3f}" for k, v in last_val.items()))
+            if time.time() - last_ckpt > 60 * float(run["ckpt_minutes"]):
+                save(step)
+                last_ckpt = time.time()
+        save(step)
+    interrupted = signal.Signals(stop.signum).name if stop.signum else None
+    if val and not last_val and not interrupted:
         last_val = validate(model, val, K, device, max_disp)
         write({"kind": "val", "step": step, "time": time.time(), **last_val})
-    summary: dict[str, Any] = {"step": step, "val": last_val, "checkpoint": str(run_dir / LAST), "world_size": world}
+    summary: dict[str, Any] = {"step": step, "val": last_val, "checkpoint": str(run_dir / LAST), "world_size": world,
+                               "interrupted": interrupted}
     if world > 1:
         digests: list[Any] = [None] * world
         dist.all_gather_object(digests, _param_digest(model))
