@@ -120,3 +120,28 @@ def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
     r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     assert _state(run)["step"] == last + 1
+
+
+def test_sigterm_to_torchrun_stops_every_rank_at_one_step(tmp_path):
+    import signal as sig
+    import time
+
+    run = tmp_path / "ddp"
+    args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29534",
+            "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
+            "--json", str(tmp_path / "summary.json")]
+    for o in TINY + ["optim.total_steps=100000", "run.ckpt_minutes=1000"]:
+        args += ["--set", o]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    log = run / "log.jsonl"
+    t0 = time.time()
+    while time.time() - t0 < 180 and (not log.exists() or len(log.read_text().splitlines()) < 3):
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        time.sleep(0.2)
+    proc.send_signal(sig.SIGTERM)  # torchrun's agent passes SIGTERM on to both workers (and exits 1 itself)
+    _, err = proc.communicate(timeout=180)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] == "SIGTERM" and summary["ranks_identical"] is True, err[-2000:]
+    last = [json.loads(x) for x in log.read_text().splitlines()][-1]["step"]
+    assert _state(run)["step"] == summary["step"] == last >= 3
