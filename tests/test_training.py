@@ -88,30 +88,40 @@ def test_stop_request_first_signal_flags_second_raises():
     assert sig.getsignal(sig.SIGTERM) is before
 
 
-def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
+def _train_then_sigterm(launcher: list[str], run: Path, summary: Path) -> tuple[list[str], dict, str, int]:
+    """Start an endless tiny training run (``launcher`` + ``train ...``), SIGTERM it once 3 steps are logged.
+    Returns its args, its env, its stderr and its exit code."""
     import signal as sig
     import time
 
-    run = tmp_path / "run"
-    args = [sys.executable, "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
-            "--json", str(tmp_path / "summary.json")]
+    args = launcher + ["-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
+                       "--json", str(summary)]
     for o in TINY + ["optim.total_steps=100000", "run.ckpt_minutes=1000"]:
         args += ["--set", o]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     log = run / "log.jsonl"
     t0 = time.time()
-    while time.time() - t0 < 120 and (not log.exists() or len(log.read_text().splitlines()) < 3):
+    while time.time() - t0 < 180 and (not log.exists() or len(log.read_text().splitlines()) < 3):
         assert proc.poll() is None, proc.communicate()[1][-2000:]
         time.sleep(0.2)
     proc.send_signal(sig.SIGTERM)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err[-2000:]
+    _, err = proc.communicate(timeout=180)
+    return args, env, err, proc.returncode
+
+
+def _last_logged_step(run: Path) -> int:
+    return [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()][-1]["step"]
+
+
+def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    args, env, err, rc = _train_then_sigterm([sys.executable], run, tmp_path / "summary.json")
+    assert rc == 130, err[-2000:]
     lines = [x for x in err.splitlines() if "interrupted" in x]
     assert len(lines) == 1 and "SIGTERM" in lines[0] and "resumes" in lines[0], err[-2000:]
-    last = [json.loads(x) for x in log.read_text().splitlines()][-1]["step"]
-    state = _state(run)
-    assert state["step"] == last >= 3  # saved at the step it stopped on (the periodic save never ran)
+    last = _last_logged_step(run)
+    assert _state(run)["step"] == last >= 3  # saved at the step it stopped on (the periodic save never ran)
     assert sorted(p.name for p in run.iterdir()) == ["last.pt", "log.jsonl"]  # no temporaries
     assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] == "SIGTERM"
     r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
@@ -123,25 +133,10 @@ def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
 
 
 def test_sigterm_to_torchrun_stops_every_rank_at_one_step(tmp_path):
-    import signal as sig
-    import time
-
     run = tmp_path / "ddp"
-    args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29534",
-            "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
-            "--json", str(tmp_path / "summary.json")]
-    for o in TINY + ["optim.total_steps=100000", "run.ckpt_minutes=1000"]:
-        args += ["--set", o]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    log = run / "log.jsonl"
-    t0 = time.time()
-    while time.time() - t0 < 180 and (not log.exists() or len(log.read_text().splitlines()) < 3):
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        time.sleep(0.2)
-    proc.send_signal(sig.SIGTERM)  # torchrun's agent passes SIGTERM on to both workers (and exits 1 itself)
-    _, err = proc.communicate(timeout=180)
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29534"]
+    # torchrun's agent passes SIGTERM on to both workers (and exits 1 itself)
+    _, _, err, _ = _train_then_sigterm(launcher, run, tmp_path / "summary.json")
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["interrupted"] == "SIGTERM" and summary["ranks_identical"] is True, err[-2000:]
-    last = [json.loads(x) for x in log.read_text().splitlines()][-1]["step"]
-    assert _state(run)["step"] == summary["step"] == last >= 3
+    assert _state(run)["step"] == summary["step"] == _last_logged_step(run) >= 3
