@@ -20,22 +20,22 @@ import numpy as np
 import torch
 
 from stereo_unc.cli.common import emit_json
-from stereo_unc.evaluation.evaluate import dataset_key, default_max_disp, metric_disparity, open_samples
-from stereo_unc.evaluation.metrics import kitti_fill
+from stereo_unc.evaluation.evaluate import (
+    dataset_key,
+    default_max_disp,
+    metric_disparity,
+    open_samples,
+    uncertainty_pixels,
+)
 from stereo_unc.evaluation.uncertainty_metrics import spearman_block_ci
 from stereo_unc.inference.predictor import Predictor
 
 
 def eval_maps(pred: object, gt: np.ndarray) -> dict[str, np.ndarray]:
     """|error| and the three variances on eval's pixels (NaN elsewhere) of one prediction."""
-    est = kitti_fill(metric_disparity(pred))
-    g = np.asarray(gt, dtype=np.float64)
-    maps = {"total": pred.aleatoric + pred.epistemic, "epistemic": pred.epistemic, "aleatoric": pred.aleatoric}
-    ok = np.isfinite(g) & np.isfinite(est)
-    for u in maps.values():
-        ok &= np.isfinite(u)
-    maps["err"] = np.abs(est.astype(np.float64) - g)
-    return {k: np.where(ok, v, np.nan) for k, v in maps.items()}
+    est, g, maps, ok = uncertainty_pixels(metric_disparity(pred), gt, pred.aleatoric, pred.epistemic)
+    maps = {**maps, "err": np.abs(est.astype(np.float64) - g.astype(np.float64))}
+    return {k: np.where(ok, np.asarray(v, dtype=np.float64), np.nan) for k, v in maps.items()}
 
 
 def _fmt(v: dict[str, float]) -> str:

@@ -30,7 +30,8 @@ def train(
     from stereo_unc.training.config import load_config
     from stereo_unc.training.loop import train as run_training
 
-    if os.environ.get("RANK", "0") == "0":
+    reports = os.environ.get("RANK", "0") == "0"  # under torchrun only rank 0 reports
+    if reports:
         check_json_target(json_path, overwrite)  # refuse an existing --json before training, not after
     overrides = list(set_)
     if init_from:
@@ -53,7 +54,7 @@ def train(
             err_console.print(msg, markup=False, highlight=False)
 
     summary = run_training(cfg, run_dir, command=command, log=log)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun only rank 0 reports
+    if reports:
         emit_json(summary, json_path, overwrite)
         if summary.get("interrupted"):
             print(f"stereo-unc: interrupted ({summary['interrupted']}) at step {summary['step']}; checkpoint "

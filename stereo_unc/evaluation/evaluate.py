@@ -52,6 +52,7 @@ __all__ = [
     "DisparityScorer",
     "UncertaintyScorer",
     "uncertainty_for_image",
+    "uncertainty_pixels",
     "metric_disparity",
     "SubmissionWriter",
     "run_label",
@@ -275,6 +276,23 @@ def _subset_params(params: Any, mask: np.ndarray) -> Any:
     )
 
 
+def uncertainty_pixels(
+    disp: np.ndarray, gt: np.ndarray, aleatoric: np.ndarray, epistemic: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """What :func:`uncertainty_for_image` scores: the disparity with holes filled as the devkit does, the GT
+    (float32), the ``aleatoric`` / ``epistemic`` / ``total`` variance maps, and the mask of pixels where GT,
+    disparity and every map are finite."""
+    from stereo_unc.evaluation.metrics import kitti_fill
+
+    est = kitti_fill(disp)
+    g = np.asarray(gt, dtype=np.float32)
+    maps = {"aleatoric": aleatoric, "epistemic": epistemic, "total": aleatoric + epistemic}
+    ok = np.isfinite(g) & np.isfinite(est)
+    for u in maps.values():
+        ok &= np.isfinite(u)
+    return est, g, maps, ok
+
+
 def uncertainty_for_image(
     disp: np.ndarray,
     gt: np.ndarray,
@@ -297,14 +315,8 @@ def uncertainty_for_image(
 
     from stereo_unc import mogel
     from stereo_unc.evaluation import uncertainty_metrics as U
-    from stereo_unc.evaluation.metrics import kitti_fill
 
-    est = kitti_fill(disp)
-    g = np.asarray(gt, dtype=np.float32)
-    maps = {"aleatoric": aleatoric, "epistemic": epistemic, "total": aleatoric + epistemic}
-    ok = np.isfinite(g) & np.isfinite(est)
-    for u in maps.values():
-        ok &= np.isfinite(u)
+    est, g, maps, ok = uncertainty_pixels(disp, gt, aleatoric, epistemic)
     n = int(ok.sum())
     out: dict[str, Any] = {"pixels": n}
     if n == 0:

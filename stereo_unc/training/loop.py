@@ -78,12 +78,13 @@ class StopRequest:
             signal.signal(s, h)
 
     def stop(self, world: int, device: torch.device) -> bool:
-        """Whether to stop now; under DDP every rank stops at the same step if any rank was signalled."""
-        if world == 1:
-            return bool(self.signum)
-        flag = torch.tensor([1.0 if self.signum else 0.0], device=device)
-        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-        return bool(flag.item())
+        """Whether to stop now. Under DDP the signal number is all-reduced, so every rank stops at the same
+        step, and reports the same signal, if any rank was signalled."""
+        if world > 1:
+            flag = torch.tensor([float(self.signum)], device=device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            self.signum = self.signum or int(flag.item())
+        return bool(self.signum)
 
 
 def _ignore_sigint(worker_id: int) -> None:
