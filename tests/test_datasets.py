@@ -19,6 +19,7 @@ from stereo_unc.errors import (
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 REAL = SHARED / "data" / "real"
+REAL_DEV = SHARED / "data" / "real-dev"
 
 
 def write_pfm(path: Path, arr: np.ndarray) -> None:
@@ -213,6 +214,213 @@ def test_loading_is_lazy(tmp_path: Path) -> None:
         _ = y.left
 
 
+def test_kitti_noc_only_layout_uses_noc_as_gt(tmp_path: Path) -> None:
+    make_kitti2015(tmp_path, frames=2, obj=False)
+    for f in (tmp_path / "training" / "disp_occ_0").iterdir():
+        f.unlink()
+    (tmp_path / "training" / "disp_occ_0").rmdir()
+    s = open_dataset("kitti2015", tmp_path)
+    assert [x.name for x in s] == ["000000_10", "000001_10"]
+    x = s[1]
+    assert x.parts == {"gt", "noc"} and x.meta["gt"] == "noc" and x.gt_path.parent.name == "disp_noc_0"
+    assert np.isfinite(x.gt).sum() == 10 and np.isinf(x.gt[3]).all() and x.gt[1, 1] == 11.0
+    np.testing.assert_array_equal(x.masks["nonocc"], np.isfinite(x.gt))
+    np.testing.assert_array_equal(x.gt_masked("nonocc"), x.gt)
+    assert any("disp_occ_0 absent: GT is the non-occluded disp_noc_0" in n for n in x.notes)
+    assert any("noc figures" in n for n in x.notes) and any("obj_map" in n for n in x.notes)
+    from stereo_unc.evaluation.evaluate import DisparityScorer
+
+    sc = DisparityScorer("kitti2015")
+    sc.add(x, np.full(x.gt.shape, 11.0, np.float32), x.name)
+    rep = sc.report()
+    assert rep["all"]["pixels"] == rep["noc"]["pixels"] == 10 and rep["all"]["EPE"] == rep["noc"]["EPE"] == 0.0
+    assert any("all-pixel metrics are the devkit's noc figures" in n for n in rep["notes"])
+    make_kitti2015(tmp_path / "full", frames=1)
+    assert open_dataset("kitti2015", tmp_path / "full")[0].meta["gt"] == "occ"
+    # KITTI 2012 the same way
+    t = tmp_path / "k12" / "training"
+    write_png(t / "colored_0" / "000000_10.png", rgb())
+    write_png(t / "colored_1" / "000000_10.png", rgb())
+    write_png(t / "disp_noc" / "000000_10.png", np.full((4, 6), 768, np.uint16))
+    y = open_dataset("kitti2012", tmp_path / "k12")[0]
+    assert y.parts == {"gt", "noc"} and y.meta["gt"] == "noc" and float(y.gt[0, 0]) == 3.0
+
+
+def test_kitti_without_any_gt_folder_names_disp_occ(tmp_path: Path) -> None:
+    make_kitti2015(tmp_path, frames=1, noc=False, obj=False)
+    for f in (tmp_path / "training" / "disp_occ_0").iterdir():
+        f.unlink()
+    (tmp_path / "training" / "disp_occ_0").rmdir()
+    with pytest.raises(DatasetError, match="disp_occ_0.*does not exist") as e:
+        open_dataset("kitti2015", tmp_path)
+    assert "disp_noc_0" in str(e.value) and "\n" not in str(e.value)
+    (tmp_path / "training" / "disp_noc_0").mkdir()
+    with pytest.raises(DatasetError, match="no \\*_10.png ground-truth files in .*disp_noc_0"):
+        open_dataset("kitti2015", tmp_path)
+
+
+def make_mb0506(root: Path, scene: str, value: int = 30, gt: bool = True, w: int = 6) -> None:
+    d = root / scene
+    write_png(d / "view1.png", rgb(4, w))
+    write_png(d / "view5.png", rgb(4, w))
+    if gt:
+        g = np.full((4, w), value, np.uint8)
+        g[0, 0] = 0
+        write_png(d / "disp1.png", g)
+
+
+@pytest.mark.parametrize("year", [2005, 2006])
+def test_middlebury_2005_2006_layout_and_resolutions(tmp_path: Path, year: int) -> None:
+    make_mb0506(tmp_path, "Aloe")
+    make_mb0506(tmp_path, "Baby1", gt=False)
+    (tmp_path / "notes.txt").write_text("not a scene")
+    (tmp_path / "empty").mkdir()
+    name = f"middlebury{year}"
+    a, b = open_dataset(name, tmp_path)  # default: third size
+    assert a.name == "Aloe" and a.left_path.name == "view1.png" and a.right_path.name == "view5.png"
+    assert a.meta == {"dataset": name, "resolution": "third", "gt_scale": 3, "scene": "Aloe", "disp_bound": 85.0}
+    assert a.parts == {"gt"} and a.gt.dtype == np.float32 and a.gt[1, 1] == 10.0 and np.isinf(a.gt[0, 0])
+    assert a.masks == {} and a.left.shape == (4, 6, 3)
+    assert b.parts == set() and b.gt is None and b.notes == ["disp1.png absent: no disparity metrics"]
+    assert open_dataset(name, tmp_path, resolution="HALF")[0].gt[1, 1] == 15.0
+    assert open_dataset(name, tmp_path, resolution="full")[0].gt[1, 1] == 30.0
+    with pytest.raises(OptionError, match="third, half or full"):
+        open_dataset(name, tmp_path, resolution="Q")
+    with pytest.raises(OptionError, match="gt_scale"):
+        open_dataset(name, tmp_path, gt_scale=3)
+
+
+def test_middlebury_2006_refuses_a_resolution_its_width_does_not_fit(tmp_path: Path) -> None:
+    make_mb0506(tmp_path, "Wide", w=440)  # a third-size width (full size is 1240..1396 px)
+    assert open_dataset("middlebury2006", tmp_path)[0].gt[1, 1] == 10.0
+    x = open_dataset("middlebury2006", tmp_path, resolution="full")[0]  # listing reads nothing
+    with pytest.raises(DatasetError, match="440 px wide, a third-size scene; --resolution full does not fit"):
+        _ = x.gt
+
+
+def test_middlebury_2005_2006_bad_layouts(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match=f"no <Scene>/view1.png under {tmp_path}"):
+        open_dataset("middlebury2006", tmp_path)
+    make_mb0506(tmp_path, "Aloe")
+    (tmp_path / "Aloe" / "view5.png").unlink()
+    with pytest.raises(DatasetError, match="Aloe has view1.png but no view5.png"):
+        open_dataset("middlebury2005", tmp_path)
+    with pytest.raises(DatasetError, match=str(tmp_path / "nope")):
+        open_dataset("middlebury2006", tmp_path / "nope")
+    with pytest.raises(OptionError, match="needs --root"):
+        open_dataset("middlebury2006", None)
+
+
+def make_mb0103(root: Path, scene: str, ext: str = "ppm", value: int = 80, gt: bool = True) -> None:
+    d = root / scene
+    write_png(d / f"im2.{ext}", rgb())
+    write_png(d / f"im6.{ext}", rgb())
+    if gt:
+        g = np.full((4, 6), value, np.uint8)
+        g[0, 0] = 0
+        write_png(d / f"disp2.{'pgm' if ext == 'ppm' else 'png'}", g)
+
+
+def test_middlebury_2001_2003_ppm_pgm_and_png(tmp_path: Path) -> None:
+    make_mb0103(tmp_path, "Venus", "ppm", 80)
+    make_mb0103(tmp_path, "Sawtooth", "png", 40)
+    make_mb0103(tmp_path, "Bull", "ppm", gt=False)
+    bull, saw, venus = open_dataset("middlebury2001", tmp_path)
+    assert venus.left_path.name == "im2.ppm" and venus.right_path.name == "im6.ppm"
+    assert venus.gt_path.name == "disp2.pgm" and venus.meta["gt_scale"] == 8.0
+    assert venus.gt[1, 1] == 10.0 and np.isinf(venus.gt[0, 0]) and venus.left.shape == (4, 6, 3)
+    assert saw.gt_path.name == "disp2.png" and saw.gt[1, 1] == 5.0
+    assert bull.gt is None and bull.parts == set() and "absent" in bull.notes[0]
+    teddy = open_dataset("middlebury2003", tmp_path)[2]
+    assert teddy.meta == {"dataset": "middlebury2003", "gt_scale": 4.0, "scene": "Venus", "disp_bound": 63.75}
+    assert teddy.gt[1, 1] == 20.0
+    assert open_dataset("middlebury2003", tmp_path, gt_scale=1)[2].gt[1, 1] == 80.0
+    make_mb0103(tmp_path, "Venus", "png", 16)  # both forms in one scene: the PPM / PGM files win
+    assert open_dataset("middlebury2001", tmp_path)[2].gt_path.name == "disp2.pgm"
+
+
+def test_middlebury_2001_2003_bad_layouts(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="no <Scene>/im2.ppm or <Scene>/im2.png under"):
+        open_dataset("middlebury2001", tmp_path)
+    make_mb0103(tmp_path, "Cones", "png")
+    (tmp_path / "Cones" / "im6.png").unlink()
+    with pytest.raises(DatasetError, match="Cones has im2.png but no im6.ppm or im6.png"):
+        open_dataset("middlebury2003", tmp_path)
+    make_mb0103(tmp_path, "Cones", "png")
+    with pytest.raises(OptionError, match="must be > 0"):
+        open_dataset("middlebury2003", tmp_path, gt_scale=0)
+    with pytest.raises(OptionError, match="resolution"):
+        open_dataset("middlebury2003", tmp_path, resolution="Q")
+
+
+def test_generic_gt_invalid_value(tmp_path: Path) -> None:
+    write_png(tmp_path / "l" / "0.png", rgb())
+    write_png(tmp_path / "r" / "0.png", rgb())
+    g = np.full((4, 6), 2.5, np.float32)
+    g[0, :2] = 0.0
+    g[1, 0] = np.nan
+    write_pfm(tmp_path / "g" / "0.pfm", g)
+    plain = open_dataset("generic", tmp_path, left="l/*.png", right="r/*.png", gt="g/*.pfm")[0].gt
+    assert plain[0, 0] == 0.0 and np.isinf(plain[1, 0]) and np.isfinite(plain).sum() == 23
+    x = open_dataset("generic", tmp_path, left="l/*.png", right="r/*.png", gt="g/*.pfm", gt_invalid=0)[0]
+    assert np.isinf(x.gt[0, :2]).all() and np.isfinite(x.gt).sum() == 21 and x.gt[2, 2] == 2.5
+    d = read_gt_file(tmp_path / "g" / "0.pfm", invalid=2.5)
+    assert np.isfinite(d).sum() == 2
+    mb = np.full((4, 6), 40, np.uint8)
+    write_png(tmp_path / "mb.pgm", mb)
+    assert read_gt_file(tmp_path / "mb.pgm", scale=8)[0, 0] == 5.0  # 8-bit PGM read as Middlebury GT
+    with pytest.raises(OptionError, match="gt_invalid"):
+        open_dataset("generic", tmp_path, left="l/*.png", right="r/*.png", gt="g/*.pfm", gt_invalid=float("nan"))
+    with pytest.raises(OptionError, match="gt_scale"):
+        open_dataset("generic", tmp_path, left="l/*.png", right="r/*.png", gt="g/*.pfm", gt_scale=-1)
+
+
+def test_eval_on_middlebury_2006_layout_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The new layouts through ``stereo-unc eval``: --resolution reaches the reader, MiddEval3-style metrics,
+    one-line errors."""
+    import json
+
+    from stereo_unc.cli.app import main
+
+    def run(args: list[str]) -> tuple[int, str, str]:
+        code = 0
+        try:
+            main(args)
+        except SystemExit as e:
+            code = int(e.code or 0)
+        out = capsys.readouterr()
+        return code, out.out, out.err
+
+    rng = np.random.default_rng(0)
+    d = 5
+    for scene in ("Aloe", "Baby1"):
+        tex = cv2.GaussianBlur(rng.integers(0, 256, (48, 96 + d, 3), dtype=np.uint8), (3, 3), 0)
+        write_png(tmp_path / scene / "view1.png", tex[:, :96])
+        write_png(tmp_path / scene / "view5.png", tex[:, d:])
+        g = np.full((48, 96), 2 * d, np.uint8)  # half size: value / 2
+        g[:, :d] = 0
+        write_png(tmp_path / scene / "disp1.png", g)
+    base = ["eval", "--dataset", "middlebury2006", "--root", str(tmp_path), "--weights", "sgbm", "--max-disp", "16"]
+    code, out, err = run([*base, "--resolution", "half", "--json", "-"])
+    assert code == 0, err
+    res = json.loads(out)
+    agg = res["aggregate"]["disparity"]
+    assert res["dataset"] == "middlebury2006" and agg["images"] == 2 and "nonocc" not in agg
+    assert agg["all"]["avgerr"] < 1.0 and agg["all"]["bad-3"] < 10.0  # GT read at scale 2: SGBM finds d = 5
+    assert "Middlebury 2006" in res["protocol"][0]
+    code, out, err = run(base)  # default third: GT 10 / 3 px, so SGBM's 5 px are off by 1.7 px
+    assert code == 0, err
+    assert "middlebury2006: sgbm" in out and "bad-0.5" in out and "avgerr" in out
+    code, _, err = run([*base, "--resolution", "Q"])
+    assert code == 2 and "third, half or full" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run([*base[:4], str(tmp_path / "nope"), *base[5:]])
+    assert code == 9 and str(tmp_path / "nope") in err and len(err.strip().splitlines()) == 1
+    code, _, err = run(["eval", "--dataset", "middlebury2001", "--root", str(tmp_path), "--weights", "sgbm"])
+    assert code == 9 and "im2.ppm" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run(["eval", "--dataset", "middlebury2003", "--root", str(tmp_path), "--resolution", "half"])
+    assert code == 2 and "--resolution" in err
+
+
 # ------------------------------------------------------------------------------------------ shared real data
 
 
@@ -252,3 +460,33 @@ def test_real_sceneflow() -> None:
     assert x.masks["lt192"].all() and x.left.shape == (540, 960, 3)
     with pytest.raises(DatasetError, match="frames_finalpass"):
         open_dataset("sceneflow", REAL / "sceneflow", pass_="final")
+
+
+def test_real_dev_kitti2015_noc_only() -> None:
+    _need(REAL_DEV / "kitti2015" / "training")
+    s = open_dataset("kitti2015", REAL_DEV / "kitti2015")
+    assert len(s) == 31 and s[0].name == "000002_10" and s[-1].name == "000146_10"
+    x = s[0]
+    raw = cv2.imread(str(REAL_DEV / "kitti2015/training/disp_noc_0/000002_10.png"), cv2.IMREAD_UNCHANGED)
+    assert x.parts == {"gt", "noc"} and x.meta["gt"] == "noc" and x.gt.shape == raw.shape == (375, 1242)
+    np.testing.assert_array_equal(np.isfinite(x.gt), raw > 0)
+    np.testing.assert_array_equal(x.gt[raw > 0], raw[raw > 0] / 256.0)
+    np.testing.assert_array_equal(x.gt_masked("nonocc"), x.gt)
+    assert any("noc figures" in n for n in x.notes) and x.left.shape == (375, 1242, 3)
+
+
+@pytest.mark.parametrize("year,n,first", [(2006, 14, "Aloe"), (2005, 3, "Books")])
+def test_real_dev_middlebury_2005_2006(year: int, n: int, first: str) -> None:
+    root = REAL_DEV / f"middlebury{year}"
+    _need(root)
+    s = open_dataset(f"middlebury{year}", root)
+    assert len(s) == n and s[0].name == first and all(x.parts == {"gt"} for x in s)
+    x = s[0]
+    raw = cv2.imread(str(root / first / "disp1.png"), cv2.IMREAD_UNCHANGED)
+    g = x.gt
+    assert raw.dtype == np.uint8 and g.shape == raw.shape == x.left.shape[:2]
+    np.testing.assert_array_equal(np.isfinite(g), raw > 0)
+    np.testing.assert_allclose(g[raw > 0], raw[raw > 0] / 3.0, rtol=1e-6)
+    assert 0 < g[np.isfinite(g)].max() <= 85.0  # third size: about 0..80 px
+    with pytest.raises(DatasetError, match="third-size scene"):
+        _ = open_dataset(f"middlebury{year}", root, resolution="full")[0].gt

@@ -218,7 +218,8 @@ def test_kitti2015_sgbm_d1_equals_independent(tmp_path: Path, capsys: pytest.Cap
     notes = " ".join(res["aggregate"]["disparity"]["notes"])
     assert "obj_map" in notes and "bad-3" in " ".join(res["protocol"])
     assert res["per_image"][0]["max_disp_requested"] == 192
-    assert res["aggregate"]["uncertainty"] is None
+    unc = res["aggregate"]["uncertainty"]  # SGBM's left-right check, a ranking map without a distribution
+    assert unc["total"]["spearman"] == pytest.approx(0.338, abs=0.005) and "predictive" not in unc
     # the submission PNG holds the raw prediction (holes 0); the devkit's own fill of it gives the same D1
     png = sub / "disp_0" / f"{frame}.png"
     back = read_kitti_png(png)

@@ -10,7 +10,15 @@ import typer
 
 from stereo_unc.cli.common import JSON_HELP, check_json_target, emit_json, err_console
 
-DATASET_HELP = "kitti2015, kitti2012, middlebury2014, eth3d, sceneflow or generic."
+DATASET_HELP = (
+    "kitti2015, kitti2012, middlebury2014, middlebury2006, middlebury2005, middlebury2003, middlebury2001, "
+    "eth3d, sceneflow or generic."
+)
+CORRUPT_HELP = (
+    "Photometric corruption of both views before prediction (GT unchanged): dark, noise, exposure, blur, "
+    "each NAME or NAME:SEVERITY (1..5, default 3), comma-separated for one run each (add 'clean' for a "
+    "baseline run); fixed parameter tables, seeded per sample (stereo_unc/evaluation/corrupt.py)."
+)
 
 
 def _split(spec: str) -> list[str]:
@@ -28,7 +36,12 @@ def eval_cmd(
     root: str = typer.Option(
         None, "--root", help="The dataset's own top folder (holds training/, trainingQ/, ...)."
     ),
-    resolution: str = typer.Option(None, "--resolution", help="Middlebury 2014: F, H or Q (default Q)."),
+    resolution: str = typer.Option(
+        None,
+        "--resolution",
+        help="Middlebury 2014: F, H or Q (default Q); Middlebury 2005 / 2006: third, half or full "
+        "(default third).",
+    ),
     pass_: str = typer.Option(None, "--pass", help="Scene Flow: clean or final (default clean)."),
     left: str = typer.Option(
         None, "--left", help="generic: glob of left images (relative to --root if given)."
@@ -39,7 +52,10 @@ def eval_cmd(
     ),
     gt_format: str = typer.Option(None, "--gt-format", help="generic: auto, pfm, kitti or middlebury."),
     gt_scale: float = typer.Option(
-        None, "--gt-scale", help="generic: disparity scale of 8-bit Middlebury PNG GT."
+        None,
+        "--gt-scale",
+        help="generic: disparity scale of 8-bit Middlebury PNG GT; Middlebury 2001 / 2003: divisor of disp2 "
+        "(default 8 / 4).",
     ),
     weights: str = typer.Option(
         "default",
@@ -48,6 +64,7 @@ def eval_cmd(
     ),
     compare: str = typer.Option(None, "--compare", help="A,B[,...]: evaluate several weights, side by side."),
     attack: str = typer.Option(None, "--attack", help="'fgsm': the robustness experiment (needs a network)."),
+    corrupt: str = typer.Option(None, "--corrupt", help=CORRUPT_HELP),
     epsilon: str = typer.Option(
         None,
         "--epsilon",
@@ -100,6 +117,13 @@ def eval_cmd(
         raise OptionError("--epsilon is for --attack fgsm")
     if attack is not None and save_predictions is not None:
         raise OptionError("--save-predictions cannot be combined with --attack")
+    corruptions: list[Any] = [None]
+    if corrupt is not None:
+        from stereo_unc.evaluation.corrupt import parse_corruptions
+
+        if attack is not None:
+            raise OptionError("--corrupt cannot be combined with --attack")
+        corruptions = list(parse_corruptions(corrupt))
     if compare is not None and weights != "default":
         raise OptionError("give --weights or --compare A,B, not both")
     runs = _split(compare) if compare is not None else [weights]
@@ -131,10 +155,20 @@ def eval_cmd(
     tty = (sys.stderr if to_err else sys.stdout).isatty()
     out = Console(stderr=to_err, width=None if tty else 200)
     results: list[dict[str, Any]] = []
-    for w in runs:
+    jobs = [(w, c) for w in runs for c in corruptions]
+    shared: dict[str, Any] = {}
+    if len(corruptions) > 1:  # one predictor per weights for all its corruptions; the layout is checked first
+        from stereo_unc.evaluation.evaluate import open_samples
+        from stereo_unc.inference.predictor import Predictor
+
+        open_samples(key, root, resolution=resolution, pass_=pass_, left=left, right=right, gt=gt,
+                     gt_format=gt_format, gt_scale=gt_scale, limit=limit)
+    for w, corruption in jobs:
         on_sample = None
         if sys.stderr.isatty() and json_path != "-":
             on_sample = lambda name: err_console.print(f"  {name}", style="dim")  # noqa: E731
+        if len(corruptions) > 1 and w not in shared:
+            shared = {w: Predictor(w, device=device, threads=threads)}
         if attack is not None:
             from stereo_unc.evaluation.attacks import evaluate_fgsm
 
@@ -148,8 +182,10 @@ def eval_cmd(
             )
         else:
             sp = save_predictions
-            if sp is not None and len(runs) > 1:
-                sp = sp / _safe(w if "/" not in w else Path(w).stem)
+            if sp is not None and len(jobs) > 1:
+                sub = [w if "/" not in w else Path(w).stem] if len(runs) > 1 else []
+                sub += [corruption.label] if len(corruptions) > 1 else []
+                sp = sp / _safe("_".join(sub))
             res = evaluate(
                 key,
                 root,
@@ -158,8 +194,15 @@ def eval_cmd(
                 method=method,
                 overwrite=overwrite,
                 on_sample=on_sample,
+                predictor=shared.get(w),
+                corrupt=corruption,
                 **opts,
             )
+            if corruption is not None:
+                res["label"] = f"{res['label']} + {corruption.label}"
+                res["corruption"] = corruption.record()
+                res["options"]["corrupt"] = corruption.label
+                res["notes"].append(corruption.describe())
         results.append(res)
     for res in results:
         if attack is not None:

@@ -128,3 +128,62 @@ def flip_swap(sample: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         else:
             out[k] = v
     return out
+
+
+#: Members of :func:`photometric_corruption`'s family.
+CORRUPTION_FAMILY = ("dark", "noise", "exposure", "blur")
+
+
+def photometric_corruption(sample: dict[str, np.ndarray], rng: np.random.Generator,
+                           members: tuple[str, ...] = CORRUPTION_FAMILY) -> dict[str, np.ndarray]:
+    """Opt-in training augmentation: one random member of the ``stereo-unc eval --corrupt`` family, with
+    continuous parameters spanning that suite's severities (no recipe uses it unless asked).
+
+    The member is drawn uniformly from ``members``, then (all from ``rng``):
+
+    * ``dark``: gain log-uniform in [0.05, 0.5] on both views' linear intensity, read noise uniform in
+      [0.002, 0.008], then Poisson-Gaussian noise of the reference camera (1000 photons at white) and 8-bit
+      rounding, each view with its own noise;
+    * ``noise``: Poisson-Gaussian noise at normal exposure, photons at white log-uniform in [25, 1000], read
+      noise uniform in [0.002, 0.03], then 8-bit rounding;
+    * ``exposure``: one view (either, at random) gets a linear gain in [0.4, 1.6] and a gamma in [0.7, 1.3];
+      both get the same vignetting of strength uniform in [0, 0.5];
+    * ``blur``: both views blurred by a Gaussian of sigma uniform in [0.3, 3] px.
+
+    Only 'left' and 'right' change (dtype and shape kept: uint8, or float in [0, 1] on the 8-bit grid); the
+    disparities and masks are untouched.  Raises OptionError for an unknown member.
+    """
+    from stereo_unc.errors import OptionError
+    from stereo_unc.evaluation import corrupt as C
+
+    _hw(sample)
+    bad = [m for m in members if m not in CORRUPTION_FAMILY]
+    if bad or not members:
+        raise OptionError(f"photometric_corruption: members must be among {', '.join(CORRUPTION_FAMILY)}, "
+                          f"got {members!r}")
+    kind = members[int(rng.integers(len(members)))]
+    left, right = sample["left"], sample["right"]
+    out = dict(sample)
+    if kind == "dark":
+        gain = float(np.exp(rng.uniform(np.log(0.05), np.log(0.5))))
+        read = float(rng.uniform(0.002, 0.008))
+        out["left"] = C.dark(left, gain, read, rng)
+        out["right"] = C.dark(right, gain, read, rng)
+    elif kind == "noise":
+        peak = float(np.exp(rng.uniform(np.log(25.0), np.log(1000.0))))
+        read = float(rng.uniform(0.002, 0.03))
+        out["left"] = C.noise(left, peak, read, rng)
+        out["right"] = C.noise(right, peak, read, rng)
+    elif kind == "exposure":
+        view = "right" if rng.random() < 0.5 else "left"
+        gain = float(rng.uniform(0.4, 1.6))
+        gamma = float(rng.uniform(0.7, 1.3))
+        vig = float(rng.uniform(0.0, 0.5))
+        other = "left" if view == "right" else "right"
+        out[view] = C.exposure(sample[view], gain=gain, gamma=gamma, vignetting=vig)
+        out[other] = C.exposure(sample[other], vignetting=vig)
+    else:
+        sigma = float(rng.uniform(0.3, 3.0))
+        out["left"] = C.blur(left, sigma)
+        out["right"] = C.blur(right, sigma)
+    return out

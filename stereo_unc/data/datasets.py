@@ -7,18 +7,35 @@ Layouts and what ``root`` is (always the dataset's own top folder):
 
 * ``kitti2015``: root holds ``training/`` with ``image_2`` (left), ``image_3`` (right), ``disp_occ_0``
   (all GT) and optionally ``disp_noc_0`` (non-occluded GT) and ``obj_map`` (0 background, > 0 foreground);
-  frames ``NNNNNN_10.png``.
+  frames ``NNNNNN_10.png``.  Without ``disp_occ_0`` a ``disp_noc_0`` alone is accepted: it is then the GT
+  *and* the nonocc GT (``meta["gt"] == "noc"``, else ``"occ"``), with a note that the all-pixel metrics are
+  the devkit's noc figures.
 * ``kitti2012``: root holds ``training/`` with ``colored_0``, ``colored_1``, ``disp_occ`` and optionally
-  ``disp_noc``; no object map (D1-bg/fg are not defined for 2012).
+  ``disp_noc`` (or ``disp_noc`` alone, as for 2015); no object map (D1-bg/fg are not defined for 2012).
 * ``middlebury2014``: root is the MiddEval3 folder holding ``training{F,H,Q}/<Scene>/`` with ``im0.png``,
   ``im1.png``, ``calib.txt``, ``disp0GT.pfm`` and optionally ``mask0nocc.png``; ``resolution`` F, H or Q.
+* ``middlebury2005`` / ``middlebury2006``: root holds the scene folders ``<Scene>/`` with ``view1.png``
+  (left), ``view5.png`` (right) and optionally ``disp1.png`` (8-bit left-view GT, disparity = value /
+  scale, 0 = unknown); ``resolution`` third, half or full (scale 3, 2, 1; default third, the usual
+  download).  The 8-bit encoding bounds the GT at 255 / scale px (``meta["disp_bound"]``).  A scene whose
+  width fits another resolution than the one given is refused when its GT is read (the full-size scenes
+  are 1240..1396 px wide, so third size is ~413..465 px).  No occlusion masks: ``all`` = known GT only.
+* ``middlebury2001`` / ``middlebury2003``: root holds ``<Scene>/`` with ``im2`` (left), ``im6`` (right)
+  and optionally ``disp2`` (left-view GT, value / ``gt_scale``, 0 = unknown), each as ``.ppm`` / ``.pgm``
+  or ``.png`` (a scene's ``.ppm`` / ``.pgm`` is taken when both exist).  ``gt_scale`` defaults to 8 for
+  2001 (Sawtooth, Venus, Bull, Poster, Barn1, Barn2) and 4 for 2003 (Cones, Teddy at quarter size, the
+  size of the benchmark and of both its PPM/PGM and PNG files); give 2 / 1 for the half / full-size 2003
+  files.  Tsukuba (``scene1.row3.col3.ppm``, ``truedisp.row3.col3.pgm``, scale 16) does not follow this
+  layout: read it with ``generic``.
 * ``eth3d``: root holds ``two_view_training/<scene>/{im0.png, im1.png, calib.txt}`` and
   ``two_view_training_gt/<scene>/{disp0GT.pfm, mask0nocc.png}`` (GT and masks optional per scene).
 * ``sceneflow``: root is the ``FlyingThings3D`` folder (a folder that holds ``FlyingThings3D/`` is accepted
   too) with ``frames_{cleanpass,finalpass}/TEST/{A,B,C}/NNNN/{left,right}/NNNN.png`` and
   ``disparity/TEST/{A,B,C}/NNNN/left/NNNN.pfm``; ``pass_`` clean or final.
 * ``generic``: ``left``, ``right`` and optional ``gt`` glob patterns (sorted, paired by order); GT as PFM,
-  KITTI 16-bit PNG (value / 256) or Middlebury 8-bit PNG (value / ``gt_scale``), 0 = unknown in PNGs.
+  KITTI 16-bit PNG (value / 256) or Middlebury 8-bit PNG / PGM (value / ``gt_scale``), 0 = unknown in PNGs
+  and non-finite = unknown in PFMs; ``gt_invalid`` marks one more decoded value as unknown (e.g. 0 in a
+  PFM).
 
 Masks use these names: ``nonocc`` (Middlebury / ETH3D mask == 255, KITTI: valid in ``disp_noc``),
 ``occluded`` (mask == 128), ``valid`` (mask != 0), ``fg`` (KITTI obj_map > 0), ``lt192`` (Scene Flow,
@@ -170,13 +187,23 @@ def _middlebury_png_gt(path: Path, scale: float) -> np.ndarray:
     return d
 
 
-def read_gt_file(path: str | os.PathLike[str], fmt: str = "auto", scale: float | None = None) -> np.ndarray:
-    """Read a GT disparity file: ``pfm``, ``kitti`` (16-bit PNG / 256) or ``middlebury`` (8-bit PNG / scale).
+def read_gt_file(path: str | os.PathLike[str], fmt: str = "auto", scale: float | None = None,
+                 invalid: float | None = None) -> np.ndarray:
+    """Read a GT disparity file: ``pfm``, ``kitti`` (16-bit PNG / 256) or ``middlebury`` (8-bit PNG or PGM /
+    scale).
 
-    ``auto`` picks PFM by the ``.pfm`` suffix; for PNGs it uses KITTI for 16-bit files and Middlebury for
-    8-bit files (which needs ``scale``, e.g. 4 for the quarter-size 2003 sets).  0 in a PNG is unknown.
+    ``auto`` picks PFM by the ``.pfm`` suffix; for PNGs / PGMs it uses KITTI for 16-bit files and Middlebury
+    for 8-bit files (which needs ``scale``, e.g. 4 for the quarter-size 2003 sets).  0 in a PNG is unknown,
+    as is any non-finite PFM value; ``invalid`` names one more "unknown" value, compared with the decoded
+    disparity (e.g. 0 for a PFM that stores 0 where there is no GT).  Unknown pixels are +inf.
     """
-    p = Path(path)
+    d = _read_gt_file(Path(path), fmt, scale)
+    if invalid is not None:
+        d[d == np.float32(invalid)] = np.inf
+    return d
+
+
+def _read_gt_file(p: Path, fmt: str, scale: float | None) -> np.ndarray:
     fmt = fmt.lower()
     if fmt == "auto":
         if p.suffix.lower() == ".pfm":
@@ -224,25 +251,33 @@ def _kitti(root: Path, year: int) -> list[Sample]:
         if year == 2015
         else {"left": "colored_0", "right": "colored_1", "occ": "disp_occ", "noc": "disp_noc", "obj": None}
     )
-    for key in ("left", "right", "occ"):
+    for key in ("left", "right"):
         _require_dir(train / names[key], f"KITTI {year} layout")
     noc_dir = train / names["noc"]
     obj_dir = train / names["obj"] if names["obj"] else None
-    frames = sorted(p.name for p in (train / names["occ"]).glob("*_10.png"))
+    noc_only = not (train / names["occ"]).is_dir() and noc_dir.is_dir()
+    if not noc_only:
+        _require_dir(train / names["occ"], f"KITTI {year} layout (or {names['noc']}/ alone)")
+    gt_dir = noc_dir if noc_only else train / names["occ"]
+    frames = sorted(p.name for p in gt_dir.glob("*_10.png"))
     if not frames:
-        raise DatasetError(f"KITTI {year} layout: no *_10.png ground-truth files in {train / names['occ']}")
+        raise DatasetError(f"KITTI {year} layout: no *_10.png ground-truth files in {gt_dir}")
     samples = []
     for fname in frames:
         left, right = train / names["left"] / fname, train / names["right"] / fname
         if not left.is_file() or not right.is_file():
             raise DatasetError(f"KITTI {year} layout: {fname} has GT but no image pair in {left.parent}, "
                                f"{right.parent}")
-        gt_path = train / names["occ"] / fname
+        gt_path = gt_dir / fname
         parts = {"gt"}
         notes: list[str] = []
         noc_path = noc_dir / fname
         obj_path = obj_dir / fname if obj_dir is not None else None
-        if noc_path.is_file():
+        if noc_only:
+            parts.add("noc")
+            notes.append(f"{names['occ']} absent: GT is the non-occluded {names['noc']}; all-pixel metrics are "
+                         "the devkit's noc figures")
+        elif noc_path.is_file():
             parts.add("noc")
         else:
             notes.append(f"{names['noc']} absent: noc metrics skipped")
@@ -267,7 +302,7 @@ def _kitti(root: Path, year: int) -> list[Sample]:
         samples.append(Sample(
             fname[:-4], left, right, gt_path=gt_path, gt_loader=lambda p=gt_path: _kitti_gt(p),
             masks_loader=masks, alt_gt_loaders=alt, parts=parts, notes=notes,
-            meta={"dataset": f"kitti{year}", "frame": fname[:-4]},
+            meta={"dataset": f"kitti{year}", "frame": fname[:-4], "gt": "noc" if noc_only else "occ"},
         ))
     return samples
 
@@ -307,6 +342,88 @@ def _middlebury(root: Path, resolution: str = "Q") -> list[Sample]:
             masks_loader=_mask_loader(sd / "mask0nocc.png") if "mask" in parts else None,
             calib_loader=_calib_loader(sd / "calib.txt") if "calib" in parts else None,
             parts=parts, notes=notes, meta={"dataset": "middlebury2014", "resolution": res, "scene": sd.name},
+        ))
+    return samples
+
+
+# --------------------------------------------------------------------------------------------- Middlebury 2001-2006
+
+#: ``--resolution`` of the 2005 / 2006 sets -> the divisor of their 8-bit ``disp1.png``.
+MIDDLEBURY_0506_SCALES: dict[str, int] = {"third": 3, "half": 2, "full": 1}
+#: Full-size widths of the 2005 / 2006 scenes (1240 .. 1396 px), with some slack: a width that fits one
+#: resolution only tells which size a folder holds, so a wrong ``--resolution`` is refused.
+_FULL_WIDTH_0506 = (1200, 1440)
+#: Default divisor of the 2001 / 2003 ``disp2`` files (2001: 8; 2003 quarter size, the benchmark's: 4).
+MIDDLEBURY_0103_SCALES: dict[int, float] = {2001: 8.0, 2003: 4.0}
+
+
+def _scene_dirs(root: Path, marker: tuple[str, ...]) -> list[Path]:
+    return sorted(p for p in root.iterdir() if p.is_dir() and any((p / m).is_file() for m in marker))
+
+
+def _first_file(folder: Path, names: tuple[str, ...]) -> Path | None:
+    return next((folder / n for n in names if (folder / n).is_file()), None)
+
+
+def _check_0506_size(gt_path: Path, width: int, year: int, res: str) -> None:
+    fits = [r for r, s in MIDDLEBURY_0506_SCALES.items()
+            if _FULL_WIDTH_0506[0] <= width * s <= _FULL_WIDTH_0506[1]]
+    if fits and res not in fits:
+        raise DatasetError(f"Middlebury {year} layout: {gt_path} is {width} px wide, a {fits[0]}-size scene; "
+                           f"--resolution {res} does not fit it (give --resolution {fits[0]})")
+
+
+def _middlebury_0506(root: Path, year: int, resolution: str = "third") -> list[Sample]:
+    res = str(resolution).lower()
+    if res not in MIDDLEBURY_0506_SCALES:
+        raise OptionError(f"Middlebury {year} resolution must be third, half or full, got {resolution!r}")
+    scale = MIDDLEBURY_0506_SCALES[res]
+    scenes = _scene_dirs(root, ("view1.png",))
+    if not scenes:
+        raise DatasetError(f"Middlebury {year} layout: no <Scene>/view1.png under {root}")
+    samples = []
+    for sd in scenes:
+        if not (sd / "view5.png").is_file():
+            raise DatasetError(f"Middlebury {year} layout: {sd} has view1.png but no view5.png")
+        gt_path = sd / "disp1.png"
+        has_gt = gt_path.is_file()
+
+        def load(p: Path = gt_path) -> np.ndarray:
+            d = _middlebury_png_gt(p, scale)
+            _check_0506_size(p, d.shape[1], year, res)
+            return d
+
+        samples.append(Sample(
+            sd.name, sd / "view1.png", sd / "view5.png", gt_path=gt_path if has_gt else None,
+            gt_loader=load if has_gt else None, parts={"gt"} if has_gt else set(),
+            notes=[] if has_gt else ["disp1.png absent: no disparity metrics"],
+            meta={"dataset": f"middlebury{year}", "resolution": res, "gt_scale": scale, "scene": sd.name,
+                  "disp_bound": 255.0 / scale},
+        ))
+    return samples
+
+
+def _middlebury_0103(root: Path, year: int, gt_scale: float | None = None) -> list[Sample]:
+    scale = MIDDLEBURY_0103_SCALES[year] if gt_scale is None else float(gt_scale)
+    if not scale > 0:
+        raise OptionError(f"Middlebury {year} GT scale must be > 0, got {gt_scale!r}")
+    scenes = _scene_dirs(root, ("im2.ppm", "im2.png"))
+    if not scenes:
+        raise DatasetError(f"Middlebury {year} layout: no <Scene>/im2.ppm or <Scene>/im2.png under {root}")
+    samples = []
+    for sd in scenes:
+        left = _first_file(sd, ("im2.ppm", "im2.png")) or sd / "im2.png"  # a scene folder holds one of them
+        right = _first_file(sd, ("im6.ppm", "im6.png"))
+        if right is None:
+            raise DatasetError(f"Middlebury {year} layout: {sd} has {left.name} but no im6.ppm or im6.png")
+        gt_path = _first_file(sd, ("disp2.pgm", "disp2.png"))
+        samples.append(Sample(
+            sd.name, left, right, gt_path=gt_path,
+            gt_loader=(lambda p=gt_path: _middlebury_png_gt(p, scale)) if gt_path is not None else None,
+            parts={"gt"} if gt_path is not None else set(),
+            notes=[] if gt_path is not None else ["disp2.pgm / disp2.png absent: no disparity metrics"],
+            meta={"dataset": f"middlebury{year}", "gt_scale": scale, "scene": sd.name,
+                  "disp_bound": 255.0 / scale},
         ))
     return samples
 
@@ -402,7 +519,8 @@ def _common_name(path: Path) -> str:
 
 
 def _generic(root: Path | None, left: str | None = None, right: str | None = None, gt: str | None = None,
-             gt_format: str = "auto", gt_scale: float | None = None) -> list[Sample]:
+             gt_format: str = "auto", gt_scale: float | None = None,
+             gt_invalid: float | None = None) -> list[Sample]:
     if not left or not right:
         raise OptionError("generic dataset needs left and right glob patterns (--left GLOB --right GLOB)")
 
@@ -421,11 +539,15 @@ def _generic(root: Path | None, left: str | None = None, right: str | None = Non
     fmt = gt_format.lower()
     if fmt not in ("auto", "pfm", "kitti", "middlebury"):
         raise OptionError(f"unknown GT format {gt_format!r} (use auto, pfm, kitti or middlebury)")
+    if gt_scale is not None and not gt_scale > 0:
+        raise OptionError(f"generic dataset: gt_scale must be > 0, got {gt_scale!r}")
+    if gt_invalid is not None and not np.isfinite(gt_invalid):
+        raise OptionError(f"generic dataset: gt_invalid must be a finite number, got {gt_invalid!r}")
     samples = []
     for lp, rp, gp in zip(lefts, rights, gts, strict=True):
         samples.append(Sample(
             _common_name(lp), lp, rp, gt_path=gp,
-            gt_loader=(lambda q=gp: read_gt_file(q, fmt, gt_scale)) if gp is not None else None,
+            gt_loader=(lambda q=gp: read_gt_file(q, fmt, gt_scale, gt_invalid)) if gp is not None else None,
             parts={"gt"} if gp is not None else set(),
             notes=[] if gp is not None else ["no GT given: no disparity metrics"],
             meta={"dataset": "generic", "gt_format": fmt},
@@ -433,15 +555,19 @@ def _generic(root: Path | None, left: str | None = None, right: str | None = Non
     return samples
 
 
-DATASETS = ("kitti2015", "kitti2012", "middlebury2014", "eth3d", "sceneflow", "generic")
+DATASETS = (
+    "kitti2015", "kitti2012", "middlebury2014", "middlebury2006", "middlebury2005", "middlebury2003",
+    "middlebury2001", "eth3d", "sceneflow", "generic",
+)
 
 
 def open_dataset(name: str, root: str | os.PathLike[str] | None, **opts: Any) -> list[Sample]:
     """List the samples of dataset ``name`` under ``root`` (see the module docstring for layouts).
 
-    Options: ``resolution`` (middlebury2014: F, H, Q; default Q), ``pass_`` (sceneflow: clean, final),
-    ``max_disp`` (sceneflow, default 192), ``left`` / ``right`` / ``gt`` / ``gt_format`` / ``gt_scale``
-    (generic; patterns relative to ``root`` when given).
+    Options: ``resolution`` (middlebury2014: F, H, Q, default Q; middlebury2005 / 2006: third, half, full,
+    default third), ``gt_scale`` (middlebury2001 / 2003: divisor of disp2, default 8 / 4), ``pass_``
+    (sceneflow: clean, final), ``max_disp`` (sceneflow, default 192), ``left`` / ``right`` / ``gt`` /
+    ``gt_format`` / ``gt_scale`` / ``gt_invalid`` (generic; patterns relative to ``root`` when given).
 
     Raises:
         OptionError: unknown dataset name or option.
@@ -452,7 +578,9 @@ def open_dataset(name: str, root: str | os.PathLike[str] | None, **opts: Any) ->
         raise OptionError(f"unknown dataset {name!r} (choose from {', '.join(DATASETS)})")
     allowed = {
         "kitti2015": set(), "kitti2012": set(), "middlebury2014": {"resolution"}, "eth3d": set(),
-        "sceneflow": {"pass_", "max_disp"}, "generic": {"left", "right", "gt", "gt_format", "gt_scale"},
+        "middlebury2006": {"resolution"}, "middlebury2005": {"resolution"}, "middlebury2003": {"gt_scale"},
+        "middlebury2001": {"gt_scale"}, "sceneflow": {"pass_", "max_disp"},
+        "generic": {"left", "right", "gt", "gt_format", "gt_scale", "gt_invalid"},
     }[key]
     opts = {k: v for k, v in opts.items() if v is not None}
     bad = sorted(set(opts) - allowed)
@@ -471,6 +599,10 @@ def open_dataset(name: str, root: str | os.PathLike[str] | None, **opts: Any) ->
         return _kitti(r, int(key[-4:]))
     if key == "middlebury2014":
         return _middlebury(r, **opts)
+    if key in ("middlebury2005", "middlebury2006"):
+        return _middlebury_0506(r, int(key[-4:]), **opts)
+    if key in ("middlebury2001", "middlebury2003"):
+        return _middlebury_0103(r, int(key[-4:]), **opts)
     if key == "eth3d":
         return _eth3d(r)
     if key == "sceneflow":

@@ -8,6 +8,8 @@ Disparity metrics (stereo_unc/evaluation/metrics.py, the benchmarks' definitions
   filling, with density; D1-bg/fg where obj_map exists; EPE and bad-1/2/3 (bad-3 is not D1).
 * ``middlebury2014``: bad 0.5/1/2/4, avgerr, rms, A50/A90/A95/A99 on nonocc and all, per scene and their plain
   mean; predictions clipped to ``[0, ndisp]`` of calib.txt as the SDK does.
+* ``middlebury2001`` / ``2003`` / ``2005`` / ``2006``: the same MiddEval3 definitions on ``all`` (known GT; these
+  sets ship no occlusion masks and no calib.txt), per scene and their plain mean.
 * ``eth3d``: bad-1/2/4, avgerr, rms (and quantiles) on nonocc and all, per scene and their mean.
 * ``sceneflow``: EPE (pooled and mean of images), bad-1, bad-3 on ``0 <= gt < 192`` and all pixels.
 * ``generic``: KITTI-style definitions (D1 rule, EPE, bad-1/2/3, density), pooled.
@@ -119,6 +121,8 @@ def open_samples(
     }
     takes = {
         "middlebury2014": {"resolution"},
+        **{f"middlebury{y}": {"resolution"} for y in (2005, 2006)},
+        **{f"middlebury{y}": {"gt_scale"} for y in (2001, 2003)},
         "sceneflow": {"pass_"},
         "generic": {"left", "right", "gt", "gt_format", "gt_scale"},
     }.get(key, set())
@@ -190,6 +194,14 @@ class DisparityScorer:
                 "GT is the resolution folder's own disp0GT.pfm (scale 1: Q numbers are Q-resolution numbers)",
                 "aggregate = plain mean of per-scene values (the official weighted average is not applied)",
             ]
+        if k.startswith("middlebury"):
+            return [
+                f"Middlebury {k[-4:]}: MiddEval3's definitions (bad-t = % of pixels with |err| > t for t = "
+                "0.5/1/2/3/4, avgerr, rms, A50..A99) on all pixels with known GT (8-bit disparity / scale at "
+                "the images' resolution, 0 = unknown); no occlusion masks ship with these sets, so there is "
+                "no nonocc region; holes filled like the KITTI devkit",
+                "aggregate = plain mean of per-scene values",
+            ]
         if k == "eth3d":
             return [
                 "ETH3D: bad-1/2/4 = % with |err| > t, avgerr, rms on nonocc (mask0nocc == 255) and all; "
@@ -215,6 +227,11 @@ class DisparityScorer:
         self.n_scored += 1
         k = self.key
         if k in ("kitti2015", "kitti2012", "generic"):
+            if sample.meta.get("gt") == "noc":  # a layout with disp_noc alone (datasets._kitti)
+                note = ("no disp_occ GT: 'all' is the non-occluded disp_noc GT, so all-pixel metrics are the "
+                        "devkit's noc figures")
+                if note not in self.notes:
+                    self.notes.append(note)
             obj = sample.masks.get("fg") if sample.has("obj_map") else None
             out: dict[str, Any] = {"all": self._kitti_all.add(disp, gt, obj, name)}
             noc = sample.gt_masked("nonocc") if sample.has("noc") else None
@@ -222,7 +239,7 @@ class DisparityScorer:
                 out["noc"] = self._kitti_noc.add(disp, noc, obj, name)
                 self._n_noc += 1
             return out
-        if k == "middlebury2014":
+        if k.startswith("middlebury"):  # 2014, and the 2001-2006 sets (no calib, no masks)
             ndisp = sample.calib.ndisp if sample.has("calib") and sample.calib is not None else None
             m = M.middlebury_metrics(disp, gt, sample.masks.get("nonocc"), ndisp=ndisp)
             self._mean.add(m, name)
@@ -257,7 +274,7 @@ class DisparityScorer:
                 rep["noc"].pop("notes", None)
             rep["notes"] = notes
             return rep
-        rep = self._mean.report() if k in ("middlebury2014", "eth3d") else self._sf.report()
+        rep = self._mean.report() if k.startswith("middlebury") or k == "eth3d" else self._sf.report()
         rep["notes"] = [*notes, *rep.get("notes", [])]
         return rep
 
@@ -549,6 +566,7 @@ def evaluate(
     curves: bool = True,
     predictor: Any | None = None,
     on_sample: Callable[[str], None] | None = None,
+    corrupt: Callable[[Any, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> dict[str, Any]:
     """Evaluate ``weights`` on a dataset; returns a JSON-ready dict.
 
@@ -558,7 +576,9 @@ def evaluate(
     ``disparity`` metrics, ``uncertainty`` metrics or ``None``, ``mean_aleatoric`` / ``mean_epistemic`` over
     all pixels, ``notes``), ``aggregate`` (``disparity``, ``uncertainty``), ``notes`` and ``files`` (written
     predictions).  ``predictor`` may be given to reuse a loaded :class:`Predictor` (``weights`` is then only a
-    label).  Raises the errors of :mod:`stereo_unc.errors` for bad options, layouts and weights.
+    label).  ``corrupt(sample, left, right) -> (left, right)`` replaces each pair's images before prediction
+    (e.g. :mod:`stereo_unc.evaluation.corrupt`; GT unchanged).  Raises the errors of :mod:`stereo_unc.errors`
+    for bad options, layouts and weights.
     """
     from stereo_unc.inference.predictor import Predictor
 
@@ -595,7 +615,10 @@ def evaluate(
     for s in samples:
         md, src = (max_disp, "given") if max_disp is not None else default_max_disp(key, s)
         t0 = time.perf_counter()
-        pred = predictor.predict(s.left, s.right, max_disp=md, keep_params=predictor.has_uncertainty)
+        left_img, right_img = s.left, s.right
+        if corrupt is not None:
+            left_img, right_img = corrupt(s, left_img, right_img)
+        pred = predictor.predict(left_img, right_img, max_disp=md, keep_params=predictor.has_uncertainty)
         seconds = float(pred.meta.get("timings_s", {}).get("total", time.perf_counter() - t0))
         disp = metric_disparity(pred)
         rec: dict[str, Any] = {

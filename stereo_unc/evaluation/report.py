@@ -119,6 +119,8 @@ _HEADLINE: dict[str, list[tuple[str, Column]]] = {
 
 
 def _family(key: str) -> str:
+    if key.startswith("middlebury"):  # the 2001-2006 sets are scored with MiddEval3's definitions
+        return "middlebury2014"
     return "kitti" if key in ("kitti2015", "kitti2012", "generic") else key
 
 

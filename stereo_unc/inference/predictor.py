@@ -57,18 +57,75 @@ def to_tensor(img: np.ndarray, device: torch.device | str = "cpu") -> torch.Tens
     return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)[None].to(device).float() / 255.0
 
 
-def estimate_max_disp(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> int:
-    """A coarse pass: SGBM at 1/4 size over up to 256 / 4 levels; 99.5th percentile * 1.15, rounded up to 16."""
+#: the coarse pass never searches beyond this fraction of the image width (a match that far is rare in rectified
+#: pairs: KITTI <= 0.19 w, Middlebury <= 0.3 w; an estimate above it is treated as noise-driven)
+RANGE_WIDTH_FRACTION = 0.4
+#: local grey-level standard deviation (5x5 at 1/4 size, 8-bit units) below which a match is not counted: in dark
+#: or flat regions the sensor noise, not the scene, decides SGBM's winner
+RANGE_MIN_CONTRAST = 2.0
+#: fraction of the coarse pass's pixels that must be supported matches for its estimate to be trusted
+RANGE_MIN_DENSITY = 0.02
+
+
+@dataclass(frozen=True)
+class RangeEstimate:
+    """The coarse pass's decision: ``max_disp`` (a multiple of 16), the supported-match ``density``, the raw
+    percentile estimate in px (None when there were too few supported matches), whether the estimate is in
+    doubt (``doubt``: a fallback or a cap decided it) and ``reason`` (one line for the sidecar)."""
+
+    max_disp: int
+    density: float
+    raw: float | None
+    doubt: bool
+    reason: str
+
+
+def estimate_range(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> RangeEstimate:
+    """The disparity search range for a pair, from a coarse pass that noise cannot drive.
+
+    SGBM (the comparator's settings) at 1/4 size over up to half the width. A match counts only when it is
+    *supported*: SGBM kept it (uniqueness, left-right and speckle checks), at least 6 of its 3x3 neighbours
+    are kept too, it lies within 1 px (at 1/4 size) of their median and the left view has contrast there
+    (local grey standard deviation >= ``RANGE_MIN_CONTRAST``). Isolated matches in dark, noisy or
+    textureless regions are what drove the old estimate (99.5th percentile of all kept matches) to the top of
+    its search. The range is the 99.5th percentile of the supported matches x 1.15 + 8 px, rounded up to a
+    multiple of 16, at least 32 and at most ``RANGE_WIDTH_FRACTION`` of the width (and ``cap``). With fewer
+    supported matches than ``RANGE_MIN_DENSITY`` of the pixels (or 100) the pass is not trusted: the range
+    falls back to min(192, width / 4) and the estimate is marked as in doubt.
+    """
     h, w = left.shape[:2]
     f = 4 if min(h, w) >= 4 * MIN_SIZE else 1
     small = [cv2.resize(x, (w // f, h // f), interpolation=cv2.INTER_AREA) for x in (left, right)]
     levels = min(cap // f, max(16, (w // f) // 2))
     res = sgbm(small[0], small[1], levels)
-    d = res.raw[res.valid]
-    if d.size < 100:
-        return num_disparities(min(192, w // 2))
-    est = float(np.percentile(d, 99.5)) * f * 1.15
-    return int(min(cap, num_disparities(max(32, est))))
+    kept = res.valid.astype(np.float32)
+    d = np.where(res.valid, res.raw, 0.0).astype(np.float32)
+    n_kept = cv2.boxFilter(kept, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    med = cv2.medianBlur(d, 3)
+    grey = cv2.cvtColor(small[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+    mu = cv2.blur(grey, (5, 5))
+    textured = np.sqrt(np.maximum(cv2.blur(grey * grey, (5, 5)) - mu * mu, 0.0)) >= RANGE_MIN_CONTRAST
+    support = res.valid & (n_kept >= 7) & (np.abs(d - med) <= 1.0) & textured  # itself + >= 6 neighbours
+    density = float(support.mean())
+    width_cap = max(32, int(RANGE_WIDTH_FRACTION * w) // 16 * 16)
+    hi = int(min(cap, width_cap))
+    if support.sum() < max(100, RANGE_MIN_DENSITY * support.size):
+        md = num_disparities(min(192, w // 4))
+        return RangeEstimate(min(md, hi), density, None, True,
+                             f"coarse pass not trusted: {100 * density:.1f} % supported matches "
+                             f"(< {100 * RANGE_MIN_DENSITY:g} %); fallback min(192, width / 4)")
+    raw = float(np.percentile(res.raw[support], 99.5)) * f
+    md = num_disparities(max(32.0, raw * 1.15 + 8.0))
+    if md > hi:
+        return RangeEstimate(hi, density, raw, True, f"coarse estimate {md} px capped at "
+                             f"{RANGE_WIDTH_FRACTION:g} x width = {hi} px")
+    return RangeEstimate(md, density, raw, False, f"coarse pass: 99.5th percentile of supported matches "
+                         f"{raw:.1f} px x 1.15 + 8 ({100 * density:.1f} % supported)")
+
+
+def estimate_max_disp(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> int:
+    """:func:`estimate_range`'s ``max_disp`` alone."""
+    return estimate_range(left, right, cap).max_disp
 
 
 class Predictor:
@@ -79,7 +136,8 @@ class Predictor:
     """
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
-                 downsample: int | None = None, amp: bool = False) -> None:
+                 downsample: int | None = None, amp: bool = False, loaded: LoadedWeights | None = None) -> None:
+        """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -94,7 +152,7 @@ class Predictor:
             torch.set_num_threads(threads)
             cv2.setNumThreads(threads)
         t0 = time.perf_counter()
-        self.loaded: LoadedWeights = load_weights(weights)
+        self.loaded: LoadedWeights = loaded if loaded is not None else load_weights(weights)
         self.load_seconds = time.perf_counter() - t0
         self.device = torch.device(device)
         self.model = self.loaded.model.to(self.device) if self.loaded.model is not None else None
@@ -127,14 +185,21 @@ class Predictor:
         """Whether the model takes a classical SGBM prior as input (hybrid-sgbm family)."""
         return self.family == "hybrid" and getattr(self.model.cfg, "prior", None) == "sgbm"
 
-    def prior_for(self, left: np.ndarray, right: np.ndarray, md: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """The model's classical prior for one uint8 pair, as [1,1,H,W] tensors on the device."""
+    def prior_for(self, left: np.ndarray, right: np.ndarray, md: int) -> tuple[torch.Tensor, ...]:
+        """The model's classical prior for one uint8 pair, as [1,1,H,W] tensors on the device: SGBM's filled
+        disparity and validity, and for a cue head (``cue_head``) SGBM's right-view disparity."""
         d, v = prior_tensors(self.model.cfg, left, right, md)
-        return d[None].to(self.device), v[None].to(self.device)
+        out = [d[None], v[None]]
+        if getattr(self.model.cfg, "cue_head", False):
+            from stereo_unc.models.cues import right_disparity
+
+            out.append(torch.from_numpy(right_disparity(left, right, md))[None, None])
+        return tuple(t.to(self.device) for t in out)
 
     @property
     def has_uncertainty(self) -> bool:
-        return bool(self.K)
+        """MoG-EL heads, or SGBM's left-right check (a ranking map, no predictive distribution)."""
+        return bool(self.K) or self.family == "sgbm"
 
     def describe(self) -> dict[str, Any]:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
@@ -155,12 +220,15 @@ class Predictor:
             raise InvalidInputError(f"image {w}x{h} is too small: at least {MIN_SIZE}x{MIN_SIZE} pixels needed")
 
     def forward(self, left_t: torch.Tensor, right_t: torch.Tensor, max_disp: int,
-                prior: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-        """Differentiable forward on [N,3,H,W] tensors in [0, 1] (used by the FGSM attack)."""
+                prior: tuple[torch.Tensor, ...] | None = None) -> dict[str, torch.Tensor]:
+        """Differentiable forward on [N,3,H,W] tensors in [0, 1] (used by the FGSM attack). ``prior``: the
+        tensors of :meth:`prior_for`."""
         assert self.model is not None
         kw: dict[str, Any] = {"max_disp": max_disp, "downsample": self.downsample}
         if prior is not None:
-            kw["prior_disp"], kw["prior_valid"] = prior
+            kw["prior_disp"], kw["prior_valid"] = prior[0], prior[1]
+            if len(prior) > 2:
+                kw["prior_right"] = prior[2]
         with torch.autocast("cuda", enabled=self.amp and self.device.type == "cuda"):
             return api.forward(self.model, left_t, right_t, **kw)
 
@@ -189,6 +257,7 @@ class Predictor:
         md = self._range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap)
+        _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
         if scale != 1.0:
             pred = _upscale(pred, W, H, sx)
         timings["total"] = time.perf_counter() - t_all
@@ -202,8 +271,11 @@ class Predictor:
         """The disparity search range (levels at the working size) and where it came from (into ``meta``)."""
         w = left.shape[1]
         if max_disp is None:
-            md = estimate_max_disp(left, right)
-            meta["max_disp_source"] = "coarse pass (SGBM at 1/4 size, 99.5th percentile x 1.15)"
+            est = estimate_range(left, right)
+            md = est.max_disp
+            meta["max_disp_source"] = "coarse pass (SGBM at 1/4 size, supported matches)"
+            meta["range"] = {"decision": est.reason, "doubt": est.doubt, "supported_density": round(est.density, 4),
+                             "percentile_px": None if est.raw is None else round(est.raw * sx, 2)}
         else:
             if max_disp < 1:
                 raise OptionError(f"--max-disp must be >= 1, got {max_disp}")
@@ -215,7 +287,7 @@ class Predictor:
 
     @torch.no_grad()
     def predict_tensors(self, left_t: torch.Tensor, right_t: torch.Tensor, max_disp: int,
-                        prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+                        prior: tuple[torch.Tensor, ...] | None = None,
                         keep_params: bool = True) -> Prediction:
         """A :class:`Prediction` for float tensors [1,3,H,W] in [0, 1] (e.g. adversarial images that are not
         uint8), built by the same maps -> moments -> summary path as :meth:`predict`."""
@@ -247,7 +319,7 @@ class Predictor:
         rt = torch.cat([to_tensor(b, self.device) for b in rights])
         prior = None
         if priors:
-            prior = (torch.cat([p[0] for p in priors]), torch.cat([p[1] for p in priors]))
+            prior = tuple(torch.cat([p[j] for p in priors]) for j in range(len(priors[0])))
         t = time.perf_counter()
         out = self.forward(lt, rt, max(mds), prior)
         t_net = time.perf_counter() - t
@@ -266,7 +338,7 @@ class Predictor:
 
     @torch.no_grad()
     def _band_maps(self, lt: torch.Tensor, rt: torch.Tensor, md: int,
-                   prior: tuple[torch.Tensor, torch.Tensor] | None, core: tuple[int, int] | None,
+                   prior: tuple[torch.Tensor, ...] | None, core: tuple[int, int] | None,
                    keep_params: bool, sums: dict[str, np.ndarray],
                    out: dict[str, torch.Tensor] | None = None, index: int = 0) -> dict[str, np.ndarray]:
         """Network + moments on one band (or the whole image). Fills ``sums`` with the sums over the ``core``
@@ -305,10 +377,7 @@ class Predictor:
                                    out=batched[0], index=batched[1])
             return self._finish(maps, band_sums, {}, keep_params, timings, t)
         if self.model is None:
-            res = sgbm(left, right, md, pad_left=bool(self.loaded.info.get("pad_left", False)))
-            timings["sgbm"] = time.perf_counter() - t
-            return Prediction(disparity=res.disparity, valid=res.valid,
-                              meta={"outputs": ["disparity"], "notes": ["SGBM has no uncertainty outputs"]})
+            return self._sgbm(left, right, md, timings, t)
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
         prior = None
         if self.has_sgbm_prior:
@@ -325,7 +394,7 @@ class Predictor:
 
             def band(b: Band) -> dict[str, np.ndarray]:
                 y0, y1 = b.y0, b.y1
-                pr = None if prior is None else (prior[0][..., y0:y1, :], prior[1][..., y0:y1, :])
+                pr = None if prior is None else tuple(p[..., y0:y1, :] for p in prior)
                 band_sums.append({})
                 return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr,
                                        (b.c0 - y0, b.c1 - y0), keep_params, band_sums[-1])
@@ -338,6 +407,23 @@ class Predictor:
             maps = self._band_maps(lt, rt, md, prior, None, keep_params, band_sums[-1])
         timings["network"] = time.perf_counter() - t
         return self._finish(maps, band_sums, meta, keep_params, timings, time.perf_counter())
+
+    def _sgbm(self, left: np.ndarray, right: np.ndarray, md: int, timings: dict[str, float], t: float) -> Prediction:
+        """The classical comparator with its left-right-check uncertainty (stereo_unc.models.cues)."""
+        from stereo_unc.models.cues import right_disparity, sgbm_lr_confidence
+
+        res = sgbm(left, right, md, pad_left=bool(self.loaded.info.get("pad_left", False)))
+        timings["sgbm"] = time.perf_counter() - t
+        t = time.perf_counter()
+        u = sgbm_lr_confidence(res.raw, right_disparity(left, right, md))
+        timings["lr_check"] = time.perf_counter() - t
+        return Prediction(disparity=res.disparity, valid=res.valid, aleatoric=u, epistemic=np.zeros_like(u),
+                          meta={"outputs": ["disparity", "aleatoric", "epistemic"],
+                                "uncertainty": "left-right check: |d_L(x) - d_R(x - d_L(x))|^2 (px^2), SGBM holes "
+                                               "and matches without a right-view value above every kept match",
+                                "notes": ["SGBM's uncertainty is its left-right check, a ranking measure in the "
+                                          "aleatoric map (epistemic is 0): not a calibrated variance, no "
+                                          "predictive distribution"]})
 
     def _finish(self, maps: dict[str, np.ndarray], band_sums: list[dict[str, np.ndarray]], meta: dict[str, Any],
                 keep_params: bool, timings: dict[str, float], t: float) -> Prediction:
@@ -359,6 +445,26 @@ class Predictor:
                                 if getattr(pred, k) is not None]
         pred.meta["notes"] = notes
         return pred
+
+
+def _keep_in_range(pred: Prediction, md: int, doubt: bool) -> None:
+    """Outputs never leave the searched range [0, md]: larger disparities are clamped to md, and there (and, when
+    the range itself is in doubt, wherever the answer lies in the top eighth of the range) the epistemic
+    variance is raised to at least ``(excess + md / 8)^2``, so those pixels show as uncertain. Recorded in
+    ``meta["range_guard"]``."""
+    d = pred.disparity
+    over = d > md
+    near = (d > 0.875 * md) if doubt else np.zeros_like(over)
+    flag = over | near
+    pred.meta["range_guard"] = {"clamped_pixels": int(over.sum()), "flagged_pixels": int(flag.sum()),
+                                "max_disp": md}
+    if not flag.any():
+        return
+    excess = np.maximum(d - md, 0.0)
+    pred.disparity = np.minimum(d, np.float32(md)).astype(np.float32)
+    if pred.epistemic is not None:
+        floor = ((excess + md / 8.0) ** 2).astype(np.float32)
+        pred.epistemic = np.where(flag, np.maximum(pred.epistemic, floor), pred.epistemic).astype(np.float32)
 
 
 def _summary(band_sums: list[dict[str, np.ndarray]]) -> dict[str, Any]:

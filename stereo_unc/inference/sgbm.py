@@ -43,14 +43,14 @@ def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: boo
         pad = (0, 0, nd, 0)
         lp = cv2.copyMakeBorder(left, *pad, cv2.BORDER_CONSTANT, value=0)
         rp = cv2.copyMakeBorder(right, *pad, cv2.BORDER_CONSTANT, value=0)
-        raw = np.ascontiguousarray(_sgbm_raw(lp, rp, nd)[:, nd:])
+        raw = np.ascontiguousarray(sgbm_raw(lp, rp, nd)[:, nd:])
     else:
-        raw = _sgbm_raw(left, right, nd)
+        raw = sgbm_raw(left, right, nd)
     filled = kitti_fill(raw, leftover=0.0)  # the devkit's background interpolation
     return SGBMResult(raw=raw, valid=np.isfinite(raw), disparity=filled)
 
 
-def _sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
+def sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
     """OpenCV's disparity with ``nd`` levels, invalid (and zero) pixels as NaN, float32."""
     bs = BLOCK_SIZE
     matcher = cv2.StereoSGBM_create(

@@ -33,14 +33,17 @@ def forward(
     prior_valid: torch.Tensor | None = None,
     max_disp: int | None = None,
     downsample: int | None = None,
+    prior_right: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Run ``model`` on RGB tensors in [0, 1] ([N,3,H,W]); returns the model's output dict.
 
-    Hybrid models take the optional SGBM prior and disparity range; STTR takes ImageNet-normalised input
+    Hybrid models take the optional SGBM prior (``prior_right``: SGBM's right-view disparity, for a cue head)
+    and disparity range; STTR takes ImageNet-normalised input
     (done here) and an optional attention stride.
     """
     if model_family(model) == "hybrid":
-        return model(left, right, prior_disp=prior_disp, prior_valid=prior_valid, max_disp=max_disp)
+        kw = {"prior_right": prior_right} if prior_right is not None else {}
+        return model(left, right, prior_disp=prior_disp, prior_valid=prior_valid, max_disp=max_disp, **kw)
     mean, std = IMAGENET_MEAN.to(left), IMAGENET_STD.to(left)
     kwargs = {"downsample": downsample} if downsample else {}
     return model((left - mean) / std, (right - mean) / std, **kwargs)

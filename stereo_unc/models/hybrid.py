@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from stereo_unc import mogel
+from stereo_unc.models.cues import N_BASE_CUES, CueHead, cue_features
 from stereo_unc.models.matching import (
     census_bits,
     census_volume,
@@ -90,6 +91,17 @@ class HybridConfig:
     # use it: synthetic AUSE-EPE 1-2 % lower, but slower and no better on real pairs
     # (configs/hybrid-sgbm-unc-curve.toml).
     unc_curve: bool = False
+    # Classical-cue uncertainty head (stereo_unc.models.cues.CueHead): left-right consistency of SGBM and of
+    # gamma against SGBM's right-view disparity, SGBM validity and distance to its holes, texture, brightness,
+    # the image border, the census cost at gamma and the uncertainty branch's own log variance, read by a small
+    # dilated CNN at 1/2 resolution that outputs the MoG-EL parameters (replacing the branch's). Trained on real
+    # pairs with everything else frozen (stereo_unc.training.cue_fit); gamma is unchanged.
+    cue_head: bool = False
+    cue_width: int = 24
+    # With cue_head: one more head output, a per-pixel weight w = sigmoid(.) that moves the final disparity
+    # between the prior and the refinement, d0 + w (gamma - d0) (starts at w ~ 0.95, i.e. near gamma). Lets
+    # real-data training undo the refinement where, on real images, SGBM's own match was better.
+    cue_blend: bool = False
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
     # synthetic pixels below 1 + 6e-6), so their variances are ~1e6 times the squared Student-t scale.
@@ -258,6 +270,10 @@ class HybridStereo(nn.Module):
             raise ValueError("unc_curve adds inputs to the uncertainty U-Net: it needs unc_branch")
         extra = ncost + 1 + (3 if cfg.unc_curve else 0)
         self.unc = RefineUNet(cfg, extra_in=extra, residual=False) if cfg.unc_branch else None
+        if cfg.cue_blend and not cfg.cue_head:
+            raise ValueError("cue_blend is an output of the cue head: it needs cue_head")
+        self.cue = (CueHead(N_BASE_CUES + ncost + 1, cfg.K, cfg.cue_width, blend=cfg.cue_blend)
+                    if cfg.cue_head else None)
         self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
                      if cfg.head_full else None)
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)
@@ -275,7 +291,10 @@ class HybridStereo(nn.Module):
         prior_disp: torch.Tensor | None = None,
         prior_valid: torch.Tensor | None = None,
         max_disp: int | None = None,
+        prior_right: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
+        """``prior_right``: SGBM's right-view disparity [N,1,H,W] (NaN = none), read by the cue head
+        (``cfg.cue_head``); computed here when not given."""
         max_disp = int(max_disp or self.cfg.max_disp)
         n, _, h, w = left.shape
         if self.coarse is None:
@@ -315,7 +334,7 @@ class HybridStereo(nn.Module):
             b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
             delta = torch.where(valid > 0.5, b_t, b_h)
         gamma = (d0 + delta).clamp(min=0.0)
-        if self.unc is not None or self.head is not None:
+        if self.unc is not None or self.head is not None or self.cue is not None:
             # matching evidence at the answer: census cost around gamma and the size of the residual
             g = gamma.detach()
             at_gamma = torch.cat([local_cost(bl, br, g, self.offsets), torch.tanh((g - d0.detach()) / 4.0)], 1)
@@ -331,12 +350,36 @@ class HybridStereo(nn.Module):
         mog = mog[..., :h, :w]
         if self.head is not None:
             mog = mog + self.head(torch.cat([x[..., :h, :w], f0[..., :h, :w], at_gamma], 1))
+        if self.cue is not None:
+            mog = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
+            if self.cfg.cue_blend:
+                mog, wl = mog[:, :-1], mog[:, -1:]
+                gamma = blend_disparity(d0, gamma, wl)
         if self.cfg.alpha_min != 1.0:
             k = self.cfg.K
             mog = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
                              mog[:, 3 * k :]], 1)
         raw = torch.cat([gamma, mog], 1).permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
+
+    def _cue_mog(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
+                 gamma: torch.Tensor, mog: torch.Tensor, at_gamma: torch.Tensor, prior_right: torch.Tensor | None,
+                 max_disp: int) -> torch.Tensor:
+        """The cue head's MoG-EL raw parameters [N,4K,H,W], from the classical cues and the branch's ``mog``."""
+        assert self.cue is not None
+        if prior_right is None:
+            prior_right = sgbm_right_prior(left, right, max_disp)
+        k = self.cfg.K
+        base = mog
+        if self.cfg.alpha_min != 1.0:
+            base = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
+                              mog[:, 3 * k :]], 1)
+        m = mogel.moments(mogel.activate(torch.cat([gamma, base], 1).permute(0, 2, 3, 1), k))
+        log_var = torch.log(m.aleatoric + m.epistemic + 1e-6).unsqueeze(1)
+        cues = cue_features(left, d0, valid, gamma.detach(), prior_right.to(left.dtype), at_gamma, log_var)
+        if getattr(self, "keep_cues", False):  # stereo_unc.training.cue_fit caches the cue maps
+            self.last_cues, self.last_prior = cues.detach(), d0.detach()
+        return self.cue(cues.detach())
 
 
 def _row_neighbours(d0: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -403,6 +446,24 @@ def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,
     [1,H,W] (filled disparity, validity as 0/1)."""
     res = classical_prior(cfg, left, right, max_disp)
     return torch.from_numpy(res.disparity)[None], torch.from_numpy(res.valid.astype(np.float32))[None]
+
+
+def blend_disparity(d0: torch.Tensor, gamma: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
+    """``d0 + sigmoid(logit) (gamma - d0)``: the cue head's choice between the prior and the refinement."""
+    return d0 + torch.sigmoid(logit) * (gamma - d0)
+
+
+def sgbm_right_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> torch.Tensor:
+    """SGBM's right-view disparity (stereo_unc.models.cues.right_disparity) for a batch of [N,3,H,W] RGB
+    tensors in [0, 1]: [N,1,H,W], NaN where SGBM gives none."""
+    from stereo_unc.models.cues import right_disparity
+
+    out = []
+    for lt, rt in zip(left, right, strict=True):
+        lu = (lt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
+        ru = (rt.detach().permute(1, 2, 0).cpu().numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
+        out.append(torch.from_numpy(right_disparity(lu, ru, max_disp))[None])
+    return torch.stack(out).to(left.device, left.dtype)
 
 
 def sgbm_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int,

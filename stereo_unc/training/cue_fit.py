@@ -1,0 +1,333 @@
+"""Fit a classical-cue uncertainty head (stereo_unc.models.cues.CueHead) on real pairs with GT.
+
+The source model (an SGBM-prior hybrid with an uncertainty branch) is frozen: its disparity gamma is not
+touched. Per training scene the cue maps, gamma and the GT are computed once (:func:`cache_scene`); the head is
+then trained on random crops with the MoG-EL loss (paper Eq. ``viewloss``: NLL + lam * regulariser, mean fixed
+to gamma) and selected on the validation scenes by the mean over datasets of Spearman(total variance, |error|).
+The calibration scale of the predictive distribution (stereo_unc.calibration.fit_scale) is fitted on the
+training scenes. :func:`export` writes weights whose model is the source plus the head (``cue_head = True``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stereo_unc import mogel
+from stereo_unc.models.cues import N_BASE_CUES, CueHead
+from stereo_unc.models.hybrid import blend_disparity
+
+
+@dataclass
+class CachedScene:
+    """What the head trains on: cue maps (float16 [C,H,W]), gamma, GT (float32 [H,W], GT inf = none) and the
+    SGBM prior d0 (float32 [H,W]; the blend output moves the answer between d0 and gamma)."""
+
+    kind: str
+    name: str
+    cues: np.ndarray
+    gamma: np.ndarray
+    gt: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+    d0: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Head training settings (defaults: the shipped recipe)."""
+
+    K: int = 20  # noqa: N815 - the paper's symbol
+    width: int = 24
+    steps: int = 3000
+    batch: int = 4
+    crop_h: int = 192
+    crop_w: int = 320
+    lr: float = 2e-3
+    lam: float = 0.05
+    alpha_min: float = 2.0
+    val_every: int = 250
+    seed: int = 0
+    blend: bool = False  # also learn the prior / refinement weight (HybridConfig.cue_blend)
+    w_l1: float = 0.5  # with blend: weight of smooth-L1(final disparity, GT) beside the MoG-EL loss
+    max_pixels: int = 8192  # GT pixels per crop that enter the loss
+
+
+def cue_model(source: str = "default", width: int = 24, blend: bool = False) -> tuple[Any, dict[str, Any]]:
+    """The source weights' model rebuilt with a (fresh) cue head; returns (model, its config dict)."""
+    from stereo_unc.models.registry import create_model
+    from stereo_unc.weights import load_weights
+
+    lw = load_weights(source)
+    src = lw.model
+    cfg = {**src.cfg.to_dict(), "cue_head": True, "cue_width": width, "cue_blend": blend}
+    model = create_model("hybrid-sgbm", cfg)
+    missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("cue.") for k in missing):
+        raise RuntimeError(f"source {source!r} does not fit a cue model: missing {missing}, unexpected {unexpected}")
+    return model.eval(), cfg
+
+
+def cache_scene(predictor: Any, left: np.ndarray, right: np.ndarray, gt: np.ndarray, max_disp: int | None,
+                kind: str, name: str) -> CachedScene:
+    """Run the frozen model once on a pair and keep its cue maps and gamma (the model must have a cue head)."""
+    model = predictor.model
+    model.keep_cues = True
+    try:
+        pred = predictor.predict(left, right, max_disp=max_disp)
+    finally:
+        model.keep_cues = False
+    cues = model.last_cues[0].numpy().astype(np.float16)
+    d0 = model.last_prior[0, 0].numpy().astype(np.float32)
+    model.last_cues = model.last_prior = None
+    return CachedScene(kind, name, cues, pred.disparity.astype(np.float32), gt.astype(np.float32),
+                       {"max_disp": pred.meta.get("max_disp")}, d0)
+
+
+def _params(raw_mog: torch.Tensor, gamma: torch.Tensor, K: int, alpha_min: float) -> mogel.MoGParams:  # noqa: N803
+    """Head output [N,4K,H,W] + gamma [N,1,H,W] -> activated parameters [N,H,W,...] (alpha floor applied)."""
+    if alpha_min != 1.0:
+        raw_mog = torch.cat([raw_mog[:, : 2 * K], mogel.alpha_floor_raw(raw_mog[:, 2 * K : 3 * K], alpha_min),
+                             raw_mog[:, 3 * K :]], 1)
+    return mogel.activate(torch.cat([gamma, raw_mog], 1).permute(0, 2, 3, 1), K)
+
+
+def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int) -> tuple[np.ndarray, ...]:
+    """A random crop (cues, gamma, GT, d0) of a cached scene, preferring crops with GT."""
+    _, h, w = s.cues.shape
+    ch, cw = min(ch, h), min(cw, w)
+    known = np.isfinite(s.gt)
+    for _ in range(10):  # prefer crops with GT (KITTI's LiDAR covers the lower part)
+        y = int(rng.integers(0, h - ch + 1))
+        x = int(rng.integers(0, w - cw + 1))
+        if known[y : y + ch, x : x + cw].mean() > 0.05:
+            break
+    sl = (slice(y, y + ch), slice(x, x + cw))
+    d0 = s.d0 if s.d0 is not None else s.gamma
+    return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], d0[sl]
+
+
+def head_outputs(head: CueHead, cues: torch.Tensor, gamma: torch.Tensor, d0: torch.Tensor, K: int,  # noqa: N803
+                 alpha_min: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The head on cue maps [1,C,H,W]: raw MoG-EL parameters [4K,H,W] (alpha floor not yet applied) and the final
+    disparity [H,W] (gamma, or with a blend output d0 + w (gamma - d0), as HybridStereo computes it)."""
+    raw = head(cues)[0]
+    if head.blend:
+        return raw[: 4 * K], blend_disparity(d0, gamma, raw[4 * K])
+    return raw, gamma
+
+
+def predict_head(head: CueHead, s: CachedScene, K: int, alpha_min: float,  # noqa: N803
+                 scale: float = 1.0) -> tuple[mogel.MoGParams, np.ndarray]:
+    """The head's parameters ([1,H,W,...], scaled by ``scale``: calibration) and final disparity on a scene."""
+    d0 = s.d0 if s.d0 is not None else s.gamma
+    with torch.no_grad():
+        raw, disp = head_outputs(head, torch.from_numpy(s.cues.astype(np.float32))[None], torch.from_numpy(s.gamma),
+                                 torch.from_numpy(d0), K, alpha_min)
+        p = _params(raw[None], disp[None, None], K, alpha_min)
+    return mogel.rescale(p, scale), disp.numpy()
+
+
+def score(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float,  # noqa: N803
+          scale: float = 1.0) -> dict[str, Any]:
+    """Ranking metrics of the head's total variance per scene and their means per dataset kind."""
+    from stereo_unc.evaluation.uncertainty_metrics import summarise_uncertainty
+
+    per: list[dict[str, Any]] = []
+    for s in scenes:
+        params, disp = predict_head(head, s, K, alpha_min, scale)
+        m = mogel.moments(params)
+        tot = (m.aleatoric + m.epistemic)[0].numpy().astype(np.float64)
+        ok = np.isfinite(s.gt) & np.isfinite(tot)
+        err = np.abs(disp[ok].astype(np.float64) - s.gt[ok])
+        err0 = np.abs(s.gamma[ok].astype(np.float64) - s.gt[ok])
+        u = summarise_uncertainty(err, tot[ok])
+        per.append({"kind": s.kind, "name": s.name, "spearman": u["spearman"], "ause_epe": u["ause_epe"],
+                    "epe": float(err.mean()), "epe_gamma": float(err0.mean())})
+    means = {}
+    for kind in sorted({p["kind"] for p in per}):
+        rows = [p for p in per if p["kind"] == kind]
+        means[kind] = {k: float(np.mean([r[k] for r in rows])) for k in ("spearman", "ause_epe", "epe", "epe_gamma")}
+    sel = float(np.mean([v["spearman"] for v in means.values()])) if means else float("nan")
+    return {"per_scene": per, "mean": means, "selection": sel}
+
+
+def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig,
+        log: Callable[[str], None] = print) -> tuple[CueHead, dict[str, Any]]:
+    """Train a head; returns the best head on the validation scenes and the history."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    cin = int(train[0].cues.shape[0])
+    head = CueHead(cin, cfg.K, cfg.width, blend=cfg.blend)
+    opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
+    kinds = sorted({s.kind for s in train})
+    by_kind = {k: [s for s in train if s.kind == k] for k in kinds}
+    best: tuple[float, dict[str, torch.Tensor], int] | None = None
+    hist: list[dict[str, Any]] = []
+    t0 = time.perf_counter()
+    for step in range(1, cfg.steps + 1):
+        opt.zero_grad()
+        total = torch.zeros(())
+        for b in range(cfg.batch):
+            pool = by_kind[kinds[(step * cfg.batch + b) % len(kinds)]]  # datasets alternate: equal weight
+            s = pool[int(rng.integers(len(pool)))]
+            c, g, y, d0 = _crop(s, rng, cfg.crop_h, cfg.crop_w)
+            known = np.flatnonzero(np.isfinite(y).ravel())
+            if known.size > cfg.max_pixels:  # the loss on a random subset of the GT pixels
+                known = rng.choice(known, cfg.max_pixels, replace=False)
+            ys, xs = np.divmod(known, y.shape[1])
+            out = head.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
+                                 torch.from_numpy(xs))  # [C_out, n]
+            g_k = torch.from_numpy(g.ravel()[known])
+            raw_k = out[: 4 * cfg.K]
+            d_k = blend_disparity(torch.from_numpy(d0.ravel()[known]), g_k, out[4 * cfg.K]) if head.blend else g_k
+            p = _params(raw_k.T[:, :, None, None], d_k[:, None, None, None], cfg.K, cfg.alpha_min)
+            yt = torch.from_numpy(y.ravel()[known])
+            loss = mogel.loss(p, yt[:, None, None], None, cfg.lam)
+            if head.blend:
+                loss = loss + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d_k, yt)
+            total = total + loss / cfg.batch
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
+        opt.step()
+        sched.step()
+        if step % cfg.val_every == 0 or step == cfg.steps:
+            sc = score(head, val, cfg.K, cfg.alpha_min) if val else {"selection": float("nan"), "mean": {}}
+            rec = {"step": step, "loss": float(total.detach()), "val": sc["mean"], "selection": sc["selection"],
+                   "minutes": round((time.perf_counter() - t0) / 60, 2)}
+            hist.append(rec)
+            log(json.dumps(rec))
+            if best is None or sc["selection"] > best[0]:
+                best = (sc["selection"], {k: v.clone() for k, v in head.state_dict().items()}, step)
+    assert best is not None
+    head.load_state_dict(best[1])
+    return head, {"history": hist, "best_step": best[2], "best_selection": best[0]}
+
+
+def calibrate(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float,  # noqa: N803
+              max_pixels: int = 400_000, seed: int = 0) -> Any:
+    """Fit the predictive scale on ``scenes`` (a random subset of at most ``max_pixels`` GT pixels)."""
+    from stereo_unc.calibration import fit_scale
+
+    fields = ("logits", "p", "gamma", "nu", "alpha", "beta")
+    parts: dict[str, list[torch.Tensor]] = {f: [] for f in fields}
+    ys = []
+    for s in scenes:
+        p, _ = predict_head(head, s, K, alpha_min)
+        ok = torch.from_numpy(np.isfinite(s.gt))
+        for f in fields:
+            parts[f].append(getattr(p, f)[0][ok])
+        ys.append(torch.from_numpy(s.gt)[ok])
+    y = torch.cat(ys)
+    idx = torch.from_numpy(np.random.default_rng(seed).permutation(len(y))[:max_pixels])
+    flat = mogel.MoGParams(**{f: torch.cat(parts[f])[idx] for f in fields})
+    return fit_scale(flat, y[idx])
+
+
+def export(source: str, head: CueHead, out: str | Path, scale: float, meta: dict[str, Any]) -> str:
+    """Weights = the source model + ``head`` as its cue head, calibration ``scale``; returns the sha256."""
+    from stereo_unc.training.checkpoint import FORMAT
+    from stereo_unc.weights import sha256_file
+
+    model, cfg = cue_model(source, width=head.width, blend=head.blend)
+    if head.net[-1].out_channels != 4 * int(cfg["K"]) + (1 if head.blend else 0):
+        raise ValueError("the head's K differs from the source model's")
+    model.cue.load_state_dict(head.state_dict())
+    cfg = {**cfg, "calibration_scale": float(scale)}
+    from stereo_unc.training.checkpoint import save_atomic
+
+    slim = {"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": cfg, "state_dict": model.state_dict(),
+            "step": None, "meta": meta}
+    save_atomic(slim, out)
+    return sha256_file(Path(out))
+
+
+def cin_for(radius: int) -> int:
+    """Cue channels for a model whose census window has ``2 radius + 1`` offsets."""
+    return N_BASE_CUES + 2 * radius + 2
+
+
+
+
+def save_cached(s: CachedScene, path: str | Path) -> None:
+    """Write a cached scene (npz, written to a temporary name then renamed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.part.npz")
+    extra = {"d0": s.d0} if s.d0 is not None else {}
+    np.savez(tmp, cues=s.cues, gamma=s.gamma, gt=s.gt, kind=s.kind, name=s.name, meta=json.dumps(s.meta), **extra)
+    tmp.replace(path)
+
+
+def load_cached(path: str | Path) -> CachedScene:
+    """Read a scene written by :func:`save_cached`."""
+    z = np.load(path)
+    return CachedScene(str(z["kind"]), str(z["name"]), z["cues"], z["gamma"], z["gt"], json.loads(str(z["meta"])),
+                       z["d0"] if "d0" in z.files else None)
+
+
+def build_cache(root: str | Path, out_dir: str | Path, source: str = "default",
+                corruptions: Sequence[str] = (), threads: int | None = None,
+                log: Callable[[str], None] = print) -> list[Path]:
+    """Cache every real-dev scene (train and val; ``corruptions``: also corrupted copies of the training
+    scenes, specs of stereo_unc.evaluation.corrupt) under ``out_dir``; existing files are kept (resumable)."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.realdev import split
+    from stereo_unc.weights import LoadedWeights
+
+    if threads:
+        torch.set_num_threads(threads)
+    model, _ = cue_model(source)
+    pr = Predictor(loaded=LoadedWeights(model, "cue-cache", "", source))
+    parts = split(root)
+    jobs: list[tuple[str, Any, str | None]] = [(sub, s, None) for sub in ("train", "val") for s in parts[sub]]
+    jobs += [("train", s, c) for c in corruptions for s in parts["train"]]
+    paths = []
+    for sub, sc, corr in jobs:
+        tag = "" if corr is None else "@" + corr.replace(":", "-")
+        path = Path(out_dir) / sub / f"{sc.kind}-{sc.name}{tag}.npz"
+        paths.append(path)
+        if path.is_file():
+            continue
+        t = time.perf_counter()
+        left, right, gt = sc.load()
+        if corr is not None:
+            from stereo_unc.evaluation.corrupt import parse_corruptions
+
+            left, right = parse_corruptions(corr)[0].apply(left, right, f"{sc.kind}/{sc.name}")
+        md = 192 if sc.kind == "kitti" else None
+        c = cache_scene(pr, left, right, gt, md, sc.kind, sc.name + tag)
+        c.meta["corrupt"] = corr
+        save_cached(c, path)
+        log(f"cached {path} in {time.perf_counter() - t:.1f} s")
+    return paths
+
+
+def add_prior(path: str | Path, root: str | Path, source: str = "default") -> bool:
+    """Fill in the SGBM prior d0 of a scene cached without it (recomputed from the same, possibly corrupted,
+    pair at the cached range); returns whether the file changed."""
+    from stereo_unc.models.hybrid import classical_prior
+    from stereo_unc.training.realdev import scenes
+    from stereo_unc.weights import load_weights
+
+    s = load_cached(path)
+    if s.d0 is not None:
+        return False
+    base, _, corr = s.name.partition("@")
+    sc = next(x for x in scenes(root) if x.kind == s.kind and x.name == base)
+    left, right, _ = sc.load()
+    if s.meta.get("corrupt"):
+        from stereo_unc.evaluation.corrupt import parse_corruptions
+
+        left, right = parse_corruptions(s.meta["corrupt"])[0].apply(left, right, f"{sc.kind}/{sc.name}")
+    cfg = load_weights(source).model.cfg
+    s.d0 = classical_prior(cfg, left, right, int(round(s.meta["max_disp"]))).disparity.astype(np.float32)
+    save_cached(s, path)
+    return True

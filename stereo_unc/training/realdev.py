@@ -1,0 +1,66 @@
+"""The real-dev scenes (``../shared/data/real-dev``) and their fixed train / validation split.
+
+The rule (docs/realdev_split.md, fixed before any scoring): KITTI 2015 frames sorted by id, validation =
+index % 4 == 3; Middlebury 2005 + 2006 third-size scenes pooled and sorted by name, validation = index % 3 == 2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stereo_unc.errors import DatasetError
+
+KITTI_VAL_EVERY, KITTI_VAL_AT = 4, 3
+MB_VAL_EVERY, MB_VAL_AT = 3, 2
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One real-dev pair: ``kind`` is ``"kitti"`` or ``"middlebury"``; GT is ``gt_scale``-encoded, 0 = none."""
+
+    kind: str
+    name: str
+    left: Path
+    right: Path
+    gt: Path
+    gt_scale: float
+
+    def load(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(left, right, gt): uint8 RGB [H,W,3] views and float32 GT (inf = unknown)."""
+        from stereo_unc.data.datasets import read_gt_file
+        from stereo_unc.io.images import read_image
+
+        fmt = "kitti" if self.kind == "kitti" else "middlebury"
+        gt = read_gt_file(self.gt, fmt, None if fmt == "kitti" else self.gt_scale)
+        return read_image(self.left), read_image(self.right), gt
+
+
+def scenes(root: str | Path) -> list[Scene]:
+    """Every real-dev scene under ``root`` (KITTI first, then Middlebury, each sorted as the split rule says)."""
+    r = Path(root)
+    kt = r / "kitti2015" / "training"
+    if not (kt / "disp_noc_0").is_dir():
+        raise DatasetError(f"real-dev root {r}: expected directory {kt / 'disp_noc_0'} does not exist")
+    out = [Scene("kitti", p.name[:-4], kt / "image_2" / p.name, kt / "image_3" / p.name, p, 256.0)
+           for p in sorted((kt / "disp_noc_0").glob("*_10.png"))]
+    mb = []
+    for year in ("middlebury2005", "middlebury2006"):
+        base = r / year
+        if base.is_dir():
+            mb += [Scene("middlebury", d.name, d / "view1.png", d / "view5.png", d / "disp1.png", 3.0)
+                   for d in base.iterdir() if (d / "disp1.png").is_file()]
+    out += sorted(mb, key=lambda s: s.name)
+    return out
+
+
+def split(root: str | Path) -> dict[str, list[Scene]]:
+    """``{"train": [...], "val": [...]}`` by the fixed rule (module docstring)."""
+    all_ = scenes(root)
+    res: dict[str, list[Scene]] = {"train": [], "val": []}
+    for kind, every, at in (("kitti", KITTI_VAL_EVERY, KITTI_VAL_AT), ("middlebury", MB_VAL_EVERY, MB_VAL_AT)):
+        for i, s in enumerate(x for x in all_ if x.kind == kind):
+            res["val" if i % every == at else "train"].append(s)
+    return res

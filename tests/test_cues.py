@@ -1,0 +1,165 @@
+"""Classical confidence cues, SGBM's left-right uncertainty, the cue head and its real-data fitting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stereo_unc.models.cues import (
+    LR_MISSING,
+    N_BASE_CUES,
+    CueHead,
+    cue_features,
+    lr_difference,
+    right_disparity,
+    sgbm_lr_confidence,
+)
+
+
+def test_lr_difference_consistent_shifted_and_outside():
+    h, w = 4, 40
+    dl = np.full((h, w), 5.0, np.float32)
+    dr = np.full((h, w), 5.0, np.float32)
+    lr = lr_difference(dl, dr)
+    assert np.all(np.isnan(lr[:, :5]))  # x - d < 0: the match is outside the right view
+    assert np.allclose(lr[:, 6:], 0.0)
+    assert np.allclose(lr_difference(dl, dr + 2.0)[:, 6:], 2.0)
+    dr_holes = dr.copy()
+    dr_holes[:, 10] = np.nan
+    lr_h = lr_difference(dl, dr_holes)
+    assert np.isnan(lr_h[0, 15]) and np.isfinite(lr_h[0, 17])  # reads right column 10 / 12
+    # fractional disparities interpolate between the two right-view columns
+    dr_ramp = np.tile(np.arange(w, dtype=np.float32), (h, 1))
+    frac = lr_difference(np.full((h, w), 2.5, np.float32), dr_ramp)
+    assert frac[0, 20] == pytest.approx(abs(2.5 - 17.5))
+
+
+def test_sgbm_lr_confidence_ranks_holes_above_kept_matches():
+    raw = np.full((6, 30), 4.0, np.float32)
+    raw[2:4, 10:20] = np.nan
+    dr = np.full((6, 30), 4.0, np.float32)
+    dr[:, 5] = 9.0  # one inconsistent column
+    u = sgbm_lr_confidence(raw, dr)
+    kept = np.isfinite(raw) & np.isfinite(lr_difference(raw, dr))
+    assert u[~np.isfinite(raw)].min() > u[kept].max()
+    assert u[0, 9] == pytest.approx(25.0)  # reads right column 5: |4 - 9|^2
+    assert u[0, 20] == 0.0
+    assert u[:, :4].min() >= (LR_MISSING + 1) ** 2  # outside the right view: no check possible
+
+
+def test_right_disparity_of_a_shifted_pair(small_pair):
+    left, right, gt = small_pair
+    dr = right_disparity(left, right, 32)
+    assert dr.shape == gt.shape and np.isfinite(dr).mean() > 0.3
+    lr = lr_difference(np.where(np.isfinite(gt), gt, np.nan).astype(np.float32), dr)
+    assert np.nanmedian(lr) < 1.0  # the GT is left-right consistent with SGBM's right view
+
+
+def test_sgbm_weights_give_a_left_right_uncertainty(small_pair):
+    from stereo_unc.inference.predictor import Predictor
+
+    left, right, gt = small_pair
+    pred = Predictor("sgbm").predict(left, right, max_disp=32)
+    assert pred.aleatoric is not None and pred.aleatoric.shape == gt.shape
+    assert np.all(pred.epistemic == 0)
+    holes = ~pred.valid
+    if holes.any():
+        assert pred.aleatoric[holes].min() > pred.aleatoric[pred.valid].max() - 1e-6 or \
+            pred.aleatoric[holes].min() >= (LR_MISSING + 1) ** 2
+    assert "left-right" in pred.meta["uncertainty"]
+
+
+def test_cue_features_and_head_shapes():
+    n, h, w = 1, 20, 36
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(n, 3, h, w, generator=g)
+    d0 = torch.rand(n, 1, h, w, generator=g) * 8
+    valid = (torch.rand(n, 1, h, w, generator=g) > 0.2).float()
+    dr = torch.rand(n, 1, h, w, generator=g) * 8
+    dr[..., 3] = float("nan")
+    at = torch.rand(n, 10, h, w, generator=g)
+    cues = cue_features(left, d0, valid, d0 + 0.5, dr, at, torch.zeros(n, 1, h, w))
+    assert cues.shape == (n, N_BASE_CUES + 10, h, w) and torch.isfinite(cues).all()
+    assert cues.abs().max() < 20
+    out = CueHead(cues.shape[1], 3)(cues)
+    assert out.shape == (n, 12, h, w)
+
+
+def test_cue_model_keeps_gamma_and_replaces_the_uncertainty(small_pair):
+    from stereo_unc.models.registry import create_model
+
+    torch.manual_seed(0)
+    base = {"K": 3, "width": 8, "levels": 3, "unc_branch": True, "alpha_min": 2.0}
+    src = create_model("hybrid-sgbm", base).eval()
+    cue = create_model("hybrid-sgbm", {**base, "cue_head": True}).eval()
+    missing, unexpected = cue.load_state_dict(src.state_dict(), strict=False)
+    assert not unexpected and missing and all(k.startswith("cue.") for k in missing)
+    left, right, _ = small_pair
+    lt = torch.from_numpy(left).permute(2, 0, 1)[None].float() / 255
+    rt = torch.from_numpy(right).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        a, b = src(lt, rt, max_disp=32), cue(lt, rt, max_disp=32)
+    assert torch.equal(a["disp"], b["disp"])
+    assert not torch.allclose(a["mog_raw"][..., 1:], b["mog_raw"][..., 1:])
+
+
+def _toy_scene(seed: int, kind: str):
+    """A cached scene whose error is large exactly where cue channel 0 is high."""
+    from stereo_unc.training.cue_fit import CachedScene
+
+    rng = np.random.default_rng(seed)
+    h, w, c = 48, 64, N_BASE_CUES + 10
+    cues = rng.normal(0, 0.3, (c, h, w)).astype(np.float32)
+    bad = np.zeros((h, w), bool)
+    for _ in range(6):
+        y, x = rng.integers(0, h - 8), rng.integers(0, w - 8)
+        bad[y : y + 8, x : x + 8] = True
+    cues[0] = np.where(bad, 1.5, 0.0)
+    gamma = rng.uniform(5, 30, (h, w)).astype(np.float32)
+    err = np.where(bad, rng.normal(0, 6, (h, w)), rng.normal(0, 0.3, (h, w)))
+    return CachedScene(kind, f"toy{seed}", cues.astype(np.float16), gamma, (gamma + err).astype(np.float32))
+
+
+def test_fit_learns_a_cue_that_predicts_the_error():
+    from stereo_unc.training.cue_fit import FitConfig, fit, score
+
+    train = [_toy_scene(i, k) for i, k in ((0, "kitti"), (1, "middlebury"), (2, "kitti"), (3, "middlebury"))]
+    val = [_toy_scene(9, "kitti"), _toy_scene(10, "middlebury")]
+    cfg = FitConfig(K=2, width=8, steps=200, batch=2, crop_h=48, crop_w=64, lr=1e-2, val_every=100)
+    torch.manual_seed(cfg.seed)
+    untrained = score(CueHead(train[0].cues.shape[0], cfg.K, cfg.width), val, cfg.K, cfg.alpha_min)["selection"]
+    head, info = fit(train, val, cfg, log=lambda _m: None)
+    sc = score(head, val, cfg.K, cfg.alpha_min)
+    # the cue alone ranks the errors at Spearman 0.54 (the oracle of this toy); an untrained head near 0
+    assert sc["selection"] > 0.28 and sc["selection"] > untrained + 0.1, (untrained, sc["mean"])
+    assert info["best_step"] in (100, 200) and sc["selection"] == pytest.approx(info["best_selection"])
+
+
+def test_range_estimate_flags_noise_and_keeps_textured_pairs():
+    from stereo_unc.data.synthetic import SynthConfig, render_pair
+    from stereo_unc.inference.predictor import estimate_range
+
+    s = render_pair(3, SynthConfig(height=256, width=512, max_disp=48.0))
+    big, gt = [s["left"], s["right"]], s["disp"]
+    est = estimate_range(*big)
+    assert not est.doubt and est.max_disp >= np.nanmax(np.where(np.isfinite(gt), gt, np.nan))
+    rng = np.random.default_rng(0)
+    dark = [np.clip(np.round(x * 0.01 + rng.normal(0, 2, x.shape)), 0, 255).astype(np.uint8) for x in big]
+    est_dark = estimate_range(*dark)
+    assert est_dark.max_disp <= 192 and est_dark.max_disp <= int(0.4 * big[0].shape[1]) + 16
+    assert est_dark.doubt, est_dark
+
+
+def test_outputs_never_leave_the_searched_range():
+    from stereo_unc.inference.predictor import Prediction, _keep_in_range
+
+    d = np.array([[10.0, 70.0, 63.0]], np.float32)
+    p = Prediction(disparity=d.copy(), aleatoric=np.ones_like(d), epistemic=np.ones_like(d))
+    _keep_in_range(p, 64, doubt=False)
+    assert p.disparity.max() <= 64 and p.disparity[0, 0] == 10
+    assert p.epistemic[0, 1] >= (6 + 8) ** 2 and p.epistemic[0, 0] == 1 and p.epistemic[0, 2] == 1
+    q = Prediction(disparity=d.copy(), aleatoric=np.ones_like(d), epistemic=np.ones_like(d))
+    _keep_in_range(q, 64, doubt=True)
+    assert q.epistemic[0, 2] >= 64  # top eighth of a doubtful range
+    assert q.meta["range_guard"]["clamped_pixels"] == 1
