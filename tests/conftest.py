@@ -57,3 +57,20 @@ def pair_files(tmp_path: Path, small_pair) -> tuple[Path, Path]:
     write_png(lp, left)
     write_png(rp, right)
     return lp, rp
+
+
+@pytest.fixture
+def cli(capsys):
+    """Run the CLI in-process: ``cli(args)`` -> (exit code, stdout, stderr)."""
+    from stereo_unc.cli.app import main
+
+    def run(args: list[str]) -> tuple[int, str, str]:
+        code = 0
+        try:
+            main(args)
+        except SystemExit as e:
+            code = int(e.code or 0)
+        out = capsys.readouterr()
+        return code, out.out, out.err
+
+    return run

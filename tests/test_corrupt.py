@@ -194,18 +194,6 @@ def test_photometric_corruption_augmentation(pair) -> None:
 # ------------------------------------------------------------------------------------------ eval --corrupt
 
 
-def _run(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    from stereo_unc.cli.app import main
-
-    code = 0
-    try:
-        main(args)
-    except SystemExit as e:
-        code = int(e.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
-
-
 def _tiny_generic(root: Path) -> list[str]:
     rng = np.random.default_rng(0)
     d = 5
@@ -222,9 +210,9 @@ def _tiny_generic(root: Path) -> list[str]:
             "--gt", "*_gt.pfm", "--max-disp", "16", "--weights", "sgbm"]
 
 
-def test_eval_corrupt_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_corrupt_cli(tmp_path: Path, cli) -> None:
     args = _tiny_generic(tmp_path)
-    code, out, err = _run([*args, "--corrupt", "clean,noise:5", "--json", "-"], capsys)
+    code, out, err = cli([*args, "--corrupt", "clean,noise:5", "--json", "-"])
     assert code == 0, err
     res = json.loads(out)
     clean, noisy = res["runs"]
@@ -235,26 +223,25 @@ def test_eval_corrupt_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     e_noisy = noisy["aggregate"]["disparity"]["all"]["EPE"]
     assert e_noisy > e_clean  # heavy sensor noise hurts SGBM on this texture
     # the same run without --corrupt is the clean row; one corruption gives one plain result
-    code, out, err = _run([*args, "--json", "-"], capsys)
+    code, out, err = cli([*args, "--json", "-"])
     assert json.loads(out)["aggregate"]["disparity"]["all"]["EPE"] == e_clean and "corruption" not in out
-    code, out, err = _run([*args, "--corrupt", "noise:5", "--json", "-"], capsys)
+    code, out, err = cli([*args, "--corrupt", "noise:5", "--json", "-"])
     one = json.loads(out)
     assert one["corruption"]["severity"] == 5 and one["aggregate"]["disparity"]["all"]["EPE"] == e_noisy
-    code, out, err = _run([*args, "--corrupt", "dark:1,dark:5", "--save-predictions", str(tmp_path / "sub")],
-                          capsys)
+    code, out, err = cli([*args, "--corrupt", "dark:1,dark:5", "--save-predictions", str(tmp_path / "sub")])
     assert code == 0, err
     assert "comparison" in out and "sgbm + dark:1" in out and "sgbm + dark:5" in out
     assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["dark_1", "dark_5"]
 
 
-def test_eval_corrupt_cli_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_corrupt_cli_errors(tmp_path: Path, cli) -> None:
     args = _tiny_generic(tmp_path)
     for spec, msg in (("fog", "unknown corruption"), ("dark:9", "1..5"), ("dark,", "empty item")):
-        code, _, err = _run([*args, "--corrupt", spec], capsys)
+        code, _, err = cli([*args, "--corrupt", spec])
         assert code == 2 and msg in err and len(err.strip().splitlines()) == 1
-    code, _, err = _run([*args, "--corrupt", "dark", "--attack", "fgsm"], capsys)
+    code, _, err = cli([*args, "--corrupt", "dark", "--attack", "fgsm"])
     assert code == 2 and "--attack" in err
-    code, _, err = _run([*args[:4], str(tmp_path / "nope"), *args[5:], "--corrupt", "dark:1,dark:2"], capsys)
+    code, _, err = cli([*args[:4], str(tmp_path / "nope"), *args[5:], "--corrupt", "dark:1,dark:2"])
     assert code == 9 and len(err.strip().splitlines()) == 1  # the layout is checked before weights load
 
 

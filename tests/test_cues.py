@@ -163,3 +163,23 @@ def test_outputs_never_leave_the_searched_range():
     _keep_in_range(q, 64, doubt=True)
     assert q.epistemic[0, 2] >= 64  # top eighth of a doubtful range
     assert q.meta["range_guard"]["clamped_pixels"] == 1
+
+
+def test_exported_cue_weights_load_and_predict(tmp_path, small_pair):
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.cue_fit import SOURCE, export
+    from stereo_unc.weights import load_weights
+
+    torch.manual_seed(0)
+    src = load_weights(SOURCE).model
+    head = CueHead(N_BASE_CUES + 2 * src.cfg.radius + 2, src.cfg.K, 8, blend=True)
+    out = tmp_path / "cue.pt"
+    export(SOURCE, head, out, 1.3, {"note": "test"})
+    lw = load_weights(str(out))
+    assert lw.model.cfg.cue_head and lw.model.cfg.cue_blend and lw.model.cfg.calibration_scale == 1.3
+    left, right, _ = small_pair
+    a = Predictor(SOURCE).predict(left, right, max_disp=32)
+    b = Predictor(str(out)).predict(left, right, max_disp=32)
+    # an untrained blend head starts at sigmoid(3) of the way from the prior to the source's gamma
+    assert np.abs(b.disparity - a.disparity).mean() < 0.2
+    assert np.isfinite(b.epistemic).all() and b.meta["predictor"]["calibration_scale"] == 1.3

@@ -375,22 +375,12 @@ def test_generic_gt_invalid_value(tmp_path: Path) -> None:
         open_dataset("generic", tmp_path, left="l/*.png", right="r/*.png", gt="g/*.pfm", gt_scale=-1)
 
 
-def test_eval_on_middlebury_2006_layout_and_its_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_eval_on_middlebury_2006_layout_and_its_errors(tmp_path: Path, cli) -> None:
     """The new layouts through ``stereo-unc eval``: --resolution reaches the reader, MiddEval3-style metrics,
     one-line errors."""
     import json
 
-    from stereo_unc.cli.app import main
-
-    def run(args: list[str]) -> tuple[int, str, str]:
-        code = 0
-        try:
-            main(args)
-        except SystemExit as e:
-            code = int(e.code or 0)
-        out = capsys.readouterr()
-        return code, out.out, out.err
-
+    run = cli
     rng = np.random.default_rng(0)
     d = 5
     for scene in ("Aloe", "Baby1"):

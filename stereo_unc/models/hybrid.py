@@ -99,8 +99,10 @@ class HybridConfig:
     cue_head: bool = False
     cue_width: int = 24
     # With cue_head: one more head output, a per-pixel weight w = sigmoid(.) that moves the final disparity
-    # between the prior and the refinement, d0 + w (gamma - d0) (starts at w ~ 0.95, i.e. near gamma). Lets
-    # real-data training undo the refinement where, on real images, SGBM's own match was better.
+    # between SGBM's kept matches and the refinement, a + w (gamma - a) with a = kept_prior_fill(d0, valid)
+    # (SGBM's verified matches, holes and the padded band filled by the KITTI devkit's row rule, i.e. close to
+    # the plain comparator); starts at w ~ 0.95, near gamma. Lets real-data training fall back to SGBM where,
+    # on real images, its own match was better than the synthetic-trained refinement.
     cue_blend: bool = False
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
@@ -354,7 +356,7 @@ class HybridStereo(nn.Module):
             mog = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
             if self.cfg.cue_blend:
                 mog, wl = mog[:, :-1], mog[:, -1:]
-                gamma = blend_disparity(d0, gamma, wl)
+                gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
         if self.cfg.alpha_min != 1.0:
             k = self.cfg.K
             mog = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
@@ -448,9 +450,17 @@ def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,
     return torch.from_numpy(res.disparity)[None], torch.from_numpy(res.valid.astype(np.float32))[None]
 
 
-def blend_disparity(d0: torch.Tensor, gamma: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
-    """``d0 + sigmoid(logit) (gamma - d0)``: the cue head's choice between the prior and the refinement."""
-    return d0 + torch.sigmoid(logit) * (gamma - d0)
+def blend_disparity(alt: torch.Tensor, gamma: torch.Tensor, logit: torch.Tensor) -> torch.Tensor:
+    """``alt + sigmoid(logit) (gamma - alt)``: the cue head's choice between SGBM and the refinement."""
+    return alt + torch.sigmoid(logit) * (gamma - alt)
+
+
+def kept_prior_fill(d0: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """SGBM's kept matches (``valid``) with every other pixel set by the KITTI devkit's row rule (the smaller of
+    the nearest kept values to the left and right; the one side's value at a row end; rows without a kept match
+    keep ``d0``) [N,1,H,W]. Rows are independent, so row bands give the same result."""
+    lv, rv, _, _ = _row_neighbours(d0, valid)
+    return torch.where(valid > 0.5, d0, torch.minimum(lv, rv))
 
 
 def sgbm_right_prior(left: torch.Tensor, right: torch.Tensor, max_disp: int) -> torch.Tensor:

@@ -3,7 +3,8 @@
 The source model (an SGBM-prior hybrid with an uncertainty branch) is frozen: its disparity gamma is not
 touched. Per training scene the cue maps, gamma and the GT are computed once (:func:`cache_scene`); the head is
 then trained on random crops with the MoG-EL loss (paper Eq. ``viewloss``: NLL + lam * regulariser, mean fixed
-to gamma) and selected on the validation scenes by the mean over datasets of Spearman(total variance, |error|).
+to gamma; with ``blend`` the blended disparity, plus smooth-L1) and selected on the validation scenes by the mean
+over datasets of Spearman(total variance, |error|) minus EPE / EPE(SGBM's kept matches, devkit-filled).
 The calibration scale of the predictive distribution (stereo_unc.calibration.fit_scale) is fitted on the
 training scenes. :func:`export` writes weights whose model is the source plus the head (``cue_head = True``).
 """
@@ -22,7 +23,13 @@ import torch
 
 from stereo_unc import mogel
 from stereo_unc.models.cues import N_BASE_CUES, CueHead
-from stereo_unc.models.hybrid import blend_disparity
+from stereo_unc.models.hybrid import blend_disparity, kept_prior_fill
+
+#: index of SGBM's validity among the cue channels (stereo_unc.models.cues.cue_features)
+CUE_VALID = 4
+
+#: the frozen model the cue head is fitted on (the previous default: synthetic-only disparity + uncertainty branch)
+SOURCE = "mogel-hybrid-sgbm-robust-unc-k20"
 
 
 @dataclass
@@ -37,6 +44,7 @@ class CachedScene:
     gt: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     d0: np.ndarray | None = None
+    alt: np.ndarray | None = None  # derived from d0 (alt_of), not saved
 
 
 @dataclass(frozen=True)
@@ -59,7 +67,7 @@ class FitConfig:
     max_pixels: int = 8192  # GT pixels per crop that enter the loss
 
 
-def cue_model(source: str = "default", width: int = 24, blend: bool = False) -> tuple[Any, dict[str, Any]]:
+def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False) -> tuple[Any, dict[str, Any]]:
     """The source weights' model rebuilt with a (fresh) cue head; returns (model, its config dict)."""
     from stereo_unc.models.registry import create_model
     from stereo_unc.weights import load_weights
@@ -109,27 +117,36 @@ def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int) -> tuple[n
         if known[y : y + ch, x : x + cw].mean() > 0.05:
             break
     sl = (slice(y, y + ch), slice(x, x + cw))
-    d0 = s.d0 if s.d0 is not None else s.gamma
-    return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], d0[sl]
+    return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], alt_of(s)[sl]
 
 
-def head_outputs(head: CueHead, cues: torch.Tensor, gamma: torch.Tensor, d0: torch.Tensor, K: int,  # noqa: N803
+def alt_of(s: CachedScene) -> np.ndarray:
+    """The blend's other end for a cached scene: SGBM's kept matches devkit-filled
+    (stereo_unc.models.hybrid.kept_prior_fill of d0 and the validity cue), float32 [H,W]; gamma without d0."""
+    if s.d0 is None:
+        return s.gamma
+    if s.alt is None:
+        v = torch.from_numpy((s.cues[CUE_VALID] > 0.5).astype(np.float32))[None, None]
+        s.alt = kept_prior_fill(torch.from_numpy(s.d0)[None, None], v)[0, 0].numpy()
+    return s.alt
+
+
+def head_outputs(head: CueHead, cues: torch.Tensor, gamma: torch.Tensor, alt: torch.Tensor, K: int,  # noqa: N803
                  alpha_min: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The head on cue maps [1,C,H,W]: raw MoG-EL parameters [4K,H,W] (alpha floor not yet applied) and the final
-    disparity [H,W] (gamma, or with a blend output d0 + w (gamma - d0), as HybridStereo computes it)."""
+    disparity [H,W] (gamma, or with a blend output alt + w (gamma - alt), as HybridStereo computes it)."""
     raw = head(cues)[0]
     if head.blend:
-        return raw[: 4 * K], blend_disparity(d0, gamma, raw[4 * K])
+        return raw[: 4 * K], blend_disparity(alt, gamma, raw[4 * K])
     return raw, gamma
 
 
 def predict_head(head: CueHead, s: CachedScene, K: int, alpha_min: float,  # noqa: N803
                  scale: float = 1.0) -> tuple[mogel.MoGParams, np.ndarray]:
     """The head's parameters ([1,H,W,...], scaled by ``scale``: calibration) and final disparity on a scene."""
-    d0 = s.d0 if s.d0 is not None else s.gamma
     with torch.no_grad():
         raw, disp = head_outputs(head, torch.from_numpy(s.cues.astype(np.float32))[None], torch.from_numpy(s.gamma),
-                                 torch.from_numpy(d0), K, alpha_min)
+                                 torch.from_numpy(alt_of(s)), K, alpha_min)
         p = _params(raw[None], disp[None, None], K, alpha_min)
     return mogel.rescale(p, scale), disp.numpy()
 
@@ -147,14 +164,21 @@ def score(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float
         ok = np.isfinite(s.gt) & np.isfinite(tot)
         err = np.abs(disp[ok].astype(np.float64) - s.gt[ok])
         err0 = np.abs(s.gamma[ok].astype(np.float64) - s.gt[ok])
+        err_alt = np.abs(alt_of(s)[ok].astype(np.float64) - s.gt[ok])
         u = summarise_uncertainty(err, tot[ok])
         per.append({"kind": s.kind, "name": s.name, "spearman": u["spearman"], "ause_epe": u["ause_epe"],
-                    "epe": float(err.mean()), "epe_gamma": float(err0.mean())})
+                    "epe": float(err.mean()), "epe_gamma": float(err0.mean()), "epe_alt": float(err_alt.mean())})
     means = {}
     for kind in sorted({p["kind"] for p in per}):
         rows = [p for p in per if p["kind"] == kind]
         means[kind] = {k: float(np.mean([r[k] for r in rows])) for k in ("spearman", "ause_epe", "epe", "epe_gamma")}
-    sel = float(np.mean([v["spearman"] for v in means.values()])) if means else float("nan")
+    # selection (fixed before the real-data runs): per dataset kind, Spearman minus the EPE relative to SGBM's
+    # kept matches devkit-filled (the blend's other end), then the mean over kinds
+    for kind, m in means.items():
+        rows = [p for p in per if p["kind"] == kind]
+        m["epe_alt"] = float(np.mean([r["epe_alt"] for r in rows]))
+        m["score"] = m["spearman"] - m["epe"] / m["epe_alt"]
+    sel = float(np.mean([v["score"] for v in means.values()])) if means else float("nan")
     return {"per_scene": per, "mean": means, "selection": sel}
 
 
@@ -168,7 +192,9 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
     opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     kinds = sorted({s.kind for s in train})
-    by_kind = {k: [s for s in train if s.kind == k] for k in kinds}
+    # per kind: clean scenes and corrupted copies (names with "@") are drawn half and half when both exist
+    by_kind = {k: [p for p in ([s for s in train if s.kind == k and "@" not in s.name],
+                               [s for s in train if s.kind == k and "@" in s.name]) if p] for k in kinds}
     best: tuple[float, dict[str, torch.Tensor], int] | None = None
     hist: list[dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -176,7 +202,8 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
         opt.zero_grad()
         total = torch.zeros(())
         for b in range(cfg.batch):
-            pool = by_kind[kinds[(step * cfg.batch + b) % len(kinds)]]  # datasets alternate: equal weight
+            pools = by_kind[kinds[(step * cfg.batch + b) % len(kinds)]]  # datasets alternate: equal weight
+            pool = pools[int(rng.integers(len(pools)))]
             s = pool[int(rng.integers(len(pool)))]
             c, g, y, d0 = _crop(s, rng, cfg.crop_h, cfg.crop_w)
             known = np.flatnonzero(np.isfinite(y).ravel())
@@ -273,7 +300,7 @@ def load_cached(path: str | Path) -> CachedScene:
                        z["d0"] if "d0" in z.files else None)
 
 
-def build_cache(root: str | Path, out_dir: str | Path, source: str = "default",
+def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
                 corruptions: Sequence[str] = (), threads: int | None = None,
                 log: Callable[[str], None] = print) -> list[Path]:
     """Cache every real-dev scene (train and val; ``corruptions``: also corrupted copies of the training
@@ -310,7 +337,7 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = "default",
     return paths
 
 
-def add_prior(path: str | Path, root: str | Path, source: str = "default") -> bool:
+def add_prior(path: str | Path, root: str | Path, source: str = SOURCE) -> bool:
     """Fill in the SGBM prior d0 of a scene cached without it (recomputed from the same, possibly corrupted,
     pair at the cached range); returns whether the file changed."""
     from stereo_unc.models.hybrid import classical_prior
@@ -331,3 +358,69 @@ def add_prior(path: str | Path, root: str | Path, source: str = "default") -> bo
     s.d0 = classical_prior(cfg, left, right, int(round(s.meta["max_disp"]))).disparity.astype(np.float32)
     save_cached(s, path)
     return True
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m stereo_unc.training.cue_fit cache|fit|export ...`` (the real-data recipe, see README)."""
+    import argparse
+    import glob
+
+    ap = argparse.ArgumentParser(prog="python -m stereo_unc.training.cue_fit", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("cache", help="cache cue maps of every real-dev scene (resumable)")
+    c.add_argument("--root", required=True)
+    c.add_argument("--out", required=True)
+    c.add_argument("--corrupt", default="", help="also corrupted copies of the training scenes, e.g. dark:3,noise:3")
+    c.add_argument("--threads", type=int, default=1)
+    f = sub.add_parser("fit", help="train a head on the cached train split, select on val")
+    f.add_argument("--cache", required=True)
+    f.add_argument("--root", required=True, help="real-dev root (to fill in missing priors)")
+    f.add_argument("--out", required=True)
+    f.add_argument("--K", type=int, default=20)
+    f.add_argument("--steps", type=int, default=1500)
+    f.add_argument("--blend", action="store_true")
+    f.add_argument("--with-corrupted", action="store_true", help="train on the corrupted copies too")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--threads", type=int, default=1)
+    e = sub.add_parser("export", help="calibrate on the clean train scenes and write weights")
+    e.add_argument("--cache", required=True)
+    e.add_argument("--head", required=True)
+    e.add_argument("--out", required=True)
+    a = ap.parse_args(argv)
+    if a.cmd == "cache":
+        corr = [x for x in a.corrupt.split(",") if x]
+        build_cache(a.root, a.out, corruptions=corr, threads=a.threads)
+        return
+    torch.set_num_threads(getattr(a, "threads", 1) or 1)
+    if a.cmd == "fit":
+        paths = sorted(glob.glob(f"{a.cache}/train/*.npz"))
+        if not a.with_corrupted:
+            paths = [p for p in paths if "@" not in Path(p).name]
+        for p in paths:
+            add_prior(p, a.root)
+        train = [load_cached(p) for p in paths]
+        val = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/val/*.npz"))]
+        cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed)
+        head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True))
+        from stereo_unc.training.checkpoint import save_atomic
+
+        save_atomic({"state": head.state_dict(), "cfg": dict(cfg.__dict__), "info": json.dumps(info),
+                     "train": [s.name for s in train], "val": [s.name for s in val]}, a.out)
+        print(json.dumps(score(head, val, cfg.K, cfg.alpha_min)["mean"]))
+        return
+    obj = torch.load(a.head, map_location="cpu", weights_only=True)
+    cfg = FitConfig(**obj["cfg"])
+    head = CueHead(int(obj["state"]["l1.0.weight"].shape[1]), cfg.K, cfg.width, blend=cfg.blend)
+    head.load_state_dict(obj["state"])
+    clean = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/train/*.npz")) if "@" not in Path(p).name]
+    cal = calibrate(head, clean, cfg.K, cfg.alpha_min)
+    val = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/val/*.npz"))]
+    meta = {"recipe": "stereo_unc.training.cue_fit", "train_scenes": obj["train"], "val_scenes": obj["val"],
+            "calibration": cal.to_dict(), "fit": obj["cfg"]}
+    digest = export(SOURCE, head, a.out, cal.scale, meta)
+    print(json.dumps({"sha256": digest, "calibration": cal.to_dict(),
+                      "val": score(head, val, cfg.K, cfg.alpha_min, cal.scale)["mean"]}))
+
+
+if __name__ == "__main__":
+    main()
