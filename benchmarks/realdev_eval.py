@@ -71,11 +71,15 @@ def main() -> None:
     ap.add_argument("--fixtures", action="store_true")
     ap.add_argument("--corrupt", default=None)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--per-kind", type=int, default=None, help="only the first N scenes of each kind")
+    ap.add_argument("--no-predictive", action="store_true", help="skip NLL / coverage (the slow part)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--md", default=None)
     a = ap.parse_args()
     parts = split(a.root)
     chosen: list[Scene] = parts["train"] + parts["val"] if a.split == "all" else parts[a.split]
+    if a.per_kind:
+        chosen = [s for s in chosen if [x.name for x in chosen if x.kind == s.kind].index(s.name) < a.per_kind]
     items: list[tuple[str, str, Any]] = [(s.kind, s.name, s.load) for s in chosen]
     if a.fixtures:
         items += fixtures()
@@ -94,7 +98,7 @@ def main() -> None:
                     left, right = corr.apply(left, right, f"{kind}/{name}")
                 md = 192 if kind in ("kitti", "fixture-kitti") else None
                 t = time.perf_counter()
-                pred = pr.predict(left, right, max_disp=md, keep_params=pr.has_uncertainty)
+                pred = pr.predict(left, right, max_disp=md, keep_params=pr.has_uncertainty and not a.no_predictive)
                 rec = {"weights": w, "corrupt": None if corr is None else corr.label, "kind": kind, "name": name,
                        "seconds": round(time.perf_counter() - t, 3), "range": pred.meta.get("range"),
                        **score_one(pred, gt)}

@@ -239,7 +239,7 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
 
 
 def calibrate(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float,  # noqa: N803
-              max_pixels: int = 400_000, seed: int = 0) -> Any:
+              max_pixels: int = 60_000, seed: int = 0) -> Any:
     """Fit the predictive scale on ``scenes`` (a random subset of at most ``max_pixels`` GT pixels)."""
     from stereo_unc.calibration import fit_scale
 
