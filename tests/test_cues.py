@@ -128,11 +128,14 @@ def test_fit_learns_a_cue_that_predicts_the_error():
     val = [_toy_scene(9, "kitti"), _toy_scene(10, "middlebury")]
     cfg = FitConfig(K=2, width=8, steps=200, batch=2, crop_h=48, crop_w=64, lr=1e-2, val_every=100)
     torch.manual_seed(cfg.seed)
-    untrained = score(CueHead(train[0].cues.shape[0], cfg.K, cfg.width), val, cfg.K, cfg.alpha_min)["selection"]
+    def rho(sc: dict) -> float:
+        return float(np.mean([m["spearman"] for m in sc["mean"].values()]))
+
+    untrained = rho(score(CueHead(train[0].cues.shape[0], cfg.K, cfg.width), val, cfg.K, cfg.alpha_min))
     head, info = fit(train, val, cfg, log=lambda _m: None)
     sc = score(head, val, cfg.K, cfg.alpha_min)
     # the cue alone ranks the errors at Spearman 0.54 (the oracle of this toy); an untrained head near 0
-    assert sc["selection"] > 0.28 and sc["selection"] > untrained + 0.1, (untrained, sc["mean"])
+    assert rho(sc) > 0.28 and rho(sc) > untrained + 0.1, (untrained, sc["mean"])
     assert info["best_step"] in (100, 200) and sc["selection"] == pytest.approx(info["best_selection"])
 
 
