@@ -1,52 +1,235 @@
-"""Default-model latency on a 741x497 pair (the Middlebury-Q size), end to end, load excluded.
+"""Default-model latency on a 741x497 pair (the Middlebury-Q size): warm (in one process) or cold (as users feel it).
 
-    python benchmarks/predict_speed.py [--weights default] [--threads 2] [--repeats 5]
+    python benchmarks/predict_speed.py [--weights default] [--threads 2] [--repeats 5]            # warm
+    python benchmarks/predict_speed.py --cold [--repeats 5] [--reference DIR]                   # cold
 
-Uses the bundled scikit-image Motorcycle pair cropped to 741x497. Writes benchmarks/results/predict_speed.json
-with the median and p90 of each stage (range estimate, SGBM, network, moments) and of the whole call.
+Warm: the bundled scikit-image Motorcycle pair cropped to 741x497, one warm-up call, then ``--repeats`` calls of
+``Predictor.predict`` in one process; median and p90 of each stage (range estimate, SGBM, network, moments) and of
+the whole call. Writes benchmarks/results/predict_speed.json.
+
+Cold: ``stereo-unc predict LEFT RIGHT -o TMP --overwrite --json REC`` in a fresh process per repeat (the console
+script next to this interpreter, else ``python -m stereo_unc``), on Middlebury-Q Motorcycle when the shared data is
+there (else the bundled pair written as PNGs, what ``python -m stereo_unc.demo`` runs). Wall clock of the whole
+process, median of ``--repeats``, with the breakdown from the run's own record: ``startup`` (interpreter and CLI up
+to the command), ``imports`` (torch and the inference stack), ``load`` (weights), ``read``, ``range``, ``sgbm``,
+``network`` (the first forward), ``moments``, ``write`` and ``exit`` (the rest: argument handling, interpreter
+teardown). ``--reference DIR`` also runs the code in DIR (a directory holding a ``stereo_unc`` package, e.g.
+``git archive HEAD | tar -x -C DIR``) through ``PYTHONPATH``, interleaved with the current code (ref, current,
+ref, ...) so that machine load affects both alike; ``--current DIR`` runs another tree as the current code. A
+reference without the ``startup`` / ``imports`` / ``load`` records gets them as one figure with ``exit``. Child CPU
+time (user / sys), minor page faults and peak RSS come from ``wait4``. Writes
+benchmarks/results/predict_speed_cold.json. With ``--warm-too`` the warm numbers of both are measured too (child
+processes per variant, interleaved).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-import torch
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).parent / "results"
+MIDDLEBURY_Q = ROOT.parent / "shared" / "data" / "real" / "middlebury2014" / "trainingQ" / "Motorcycle"
+STAGES = ("startup", "imports", "load", "read", "range", "sgbm", "network", "moments", "write", "exit")
+TARGET_COLD_S = 3.0
 
-from stereo_unc.io.atomic import atomic_write_text
 
+def _warm(weights: str, threads: int, repeats: int) -> dict[str, Any]:
+    """In-process latency: one warm-up call, then ``repeats`` timed calls."""
+    import numpy as np
+    import torch
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--weights", default="default")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "predict_speed.json"))
-    a = ap.parse_args()
-    torch.set_num_threads(a.threads)
     from stereo_unc.data.samples import motorcycle
     from stereo_unc.inference.predictor import Predictor
 
+    torch.set_num_threads(threads)
     left, right = (x[:497] for x in motorcycle())
     t = time.perf_counter()
-    p = Predictor(a.weights, threads=a.threads)
+    p = Predictor(weights, threads=threads)
     load_s = time.perf_counter() - t
     p.predict(left, right)  # warm-up
-    runs = [p.predict(left, right).meta["timings_s"] for _ in range(a.repeats)]
+    runs = [p.predict(left, right).meta["timings_s"] for _ in range(repeats)]
     stages = sorted({k for r in runs for k in r})
     table = {k: {"median": float(np.median([r.get(k, 0) for r in runs])),
                  "p90": float(np.percentile([r.get(k, 0) for r in runs], 90))} for k in stages}
-    res = {"weights": p.describe(), "size": [741, 497], "threads": a.threads, "repeats": a.repeats,
-           "load_s": load_s, "stages_s": table, "machine": platform.processor() or platform.machine(),
-           "torch": torch.__version__, "target_s": 3.0}
+    return {"weights": p.describe(), "size": [741, 497], "threads": threads, "repeats": repeats, "load_s": load_s,
+            "stages_s": table, "machine": platform.processor() or platform.machine(), "torch": torch.__version__,
+            "target_s": 3.0}
+
+
+def _child_env(tree: str | None) -> dict[str, str]:
+    env = dict(os.environ)
+    if tree:
+        env["PYTHONPATH"] = os.pathsep.join([str(Path(tree).resolve()), *filter(None, [env.get("PYTHONPATH")])])
+    return env
+
+
+def _cli() -> list[str]:
+    script = Path(sys.executable).with_name("stereo-unc")  # the console script users run (not a pyenv shim)
+    return [str(script)] if script.exists() else [sys.executable, "-m", "stereo_unc"]
+
+
+def _pair(tmp: Path) -> tuple[Path, Path, str]:
+    if (MIDDLEBURY_Q / "im0.png").exists():
+        return MIDDLEBURY_Q / "im0.png", MIDDLEBURY_Q / "im1.png", "Middlebury-Q Motorcycle (741x497)"
+    from stereo_unc.data.samples import motorcycle
+    from stereo_unc.io.images import write_png
+
+    left, right = motorcycle()
+    lp, rp = tmp / "motorcycle_left.png", tmp / "motorcycle_right.png"
+    write_png(lp, left[:497])
+    write_png(rp, right[:497])
+    return lp, rp, "bundled Motorcycle pair cropped to 741x497"
+
+
+def _run_child(cmd: list[str], env: dict[str, str]) -> tuple[float, int, Any, str]:
+    """Run ``cmd``; (wall seconds, exit code, the child's rusage, stderr tail)."""
+    t = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    _, status, ru = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return wall, proc.returncode, ru, err[-400:]
+
+
+def _cold_once(tree: str | None, left: Path, right: Path, tmp: Path, threads: int | None,
+               weights: str) -> dict[str, Any]:
+    out, rec_path = tmp / "out", tmp / "rec.json"
+    cmd = [*_cli(), "predict", str(left), str(right), "-o", str(out), "--overwrite", "--weights", weights,
+           *(["--threads", str(threads)] if threads else []), "--json", str(rec_path)]
+    rec_path.unlink(missing_ok=True)
+    wall, rc, ru, err = _run_child(cmd, _child_env(tree))
+    if rc != 0:
+        raise SystemExit(f"predict failed ({rc}) for {'reference ' + tree if tree else 'current'}: {err}")
+    rec = json.loads(rec_path.read_text())
+    ts = rec.get("timings_s", {})
+    ps = {k: ts[k] for k in ("startup", "imports", "load") if k in ts}
+    stages: dict[str, float] = {k: float(ts.get(k, 0.0)) for k in ("read", "range", "sgbm", "network", "moments")}
+    stages["write"] = float(ts.get("write", 0.0))
+    inside = float(ts.get("read", 0.0)) + float(ts.get("total", 0.0)) + stages["write"]
+    if ps:
+        stages.update({k: float(ps.get(k, 0.0)) for k in ("startup", "imports", "load")})
+        stages["exit"] = wall - inside - sum(float(ps.get(k, 0.0)) for k in ("startup", "imports", "load"))
+    else:  # a reference from before these records: start-up, imports and the weights load as one figure
+        stages["startup+imports+load+exit"] = wall - inside
+    return {"wall_s": wall, "user_s": ru.ru_utime, "sys_s": ru.ru_stime, "minflt": ru.ru_minflt,
+            "peak_rss_mb": ru.ru_maxrss / 1024, "stages_s": stages, "weights": rec.get("weights", {}).get("name")}
+
+
+def _median_table(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    keys = sorted({k for r in runs for k in r["stages_s"]})
+    med = {k: statistics.median(r["stages_s"].get(k, 0.0) for r in runs) for k in keys}
+    out = {f"{k}_median": statistics.median(r[k] for r in runs) for k in ("wall_s", "user_s", "sys_s", "minflt",
+                                                                            "peak_rss_mb")}
+    out["wall_s_all"] = [round(r["wall_s"], 3) for r in runs]
+    out["stages_s_median"] = med
+    return out
+
+
+def _warm_child(tree: str | None, weights: str, threads: int, repeats: int) -> dict[str, Any]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--weights", weights, "--threads", str(threads),
+           "--repeats", str(repeats), "--_warm-child"]
+    r = subprocess.run(cmd, env=_child_env(tree), capture_output=True, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"warm child failed: {r.stderr[-400:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _fmt_row(name: str, values: list[str]) -> str:
+    return f"{name:28s}" + "".join(f"{v:>14s}" for v in values)
+
+
+def cold(a: argparse.Namespace) -> None:
+    variants = ([("reference", a.reference)] if a.reference else []) + [("current", a.current)]
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in variants}
+    warm: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in variants}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        left, right, what = _pair(tmp)
+        for i in range(a.repeats):
+            for name, tree in variants:  # interleaved: ref, current, ref, current, ...
+                runs[name].append(_cold_once(tree, left, right, tmp, a.threads, a.weights))
+                print(f"  {name:9s} run {i + 1}: {runs[name][-1]['wall_s']:.2f} s", file=sys.stderr)
+        if a.warm_too:
+            for _ in range(max(1, a.warm_blocks)):
+                for name, tree in variants:
+                    warm[name].append(_warm_child(tree, a.weights, a.threads or 2, a.repeats))
+    shown = [Path(_cli()[0]).name, "predict", "L", "R", "-o", "TMP", "--overwrite",
+             *(["--threads", str(a.threads)] if a.threads else [])]
+    res: dict[str, Any] = {"pair": what, "command": " ".join(shown),
+                           "threads": a.threads, "repeats": a.repeats, "weights": a.weights,
+                           "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                           "load_average": os.getloadavg(), "target_cold_s": TARGET_COLD_S,
+                           "note": "variants interleaved run by run; medians over repeats"}
+    for name, tree in variants:
+        res[name] = {"tree": str(Path(tree).resolve()) if tree else str(ROOT), **_median_table(runs[name]),
+                     "runs": runs[name]}
+        if warm[name]:
+            res[name]["warm"] = {"network_s_median": statistics.median(w["stages_s"]["network"]["median"]
+                                                                        for w in warm[name]),
+                                 "total_s_median": statistics.median(w["stages_s"]["total"]["median"]
+                                                                      for w in warm[name]),
+                                 "blocks": warm[name]}
+    from stereo_unc.io.atomic import atomic_write_text
+
     atomic_write_text(Path(a.out), json.dumps(res, indent=2) + "\n", overwrite=True)
-    for k in stages:
+    names = [n for n, _ in variants]
+    print(f"cold stereo-unc predict, {what}, median of {a.repeats} fresh processes (load avg "
+          f"{res['load_average'][0]:.1f})")
+    print(_fmt_row("", names))
+    for k in ("wall_s", "user_s", "sys_s", "minflt", "peak_rss_mb"):
+        print(_fmt_row(k, [f"{res[n][k + '_median']:.3f}" if k != "minflt" else f"{res[n][k + '_median']:.0f}"
+                           for n in names]))
+    stages = [s for s in (*STAGES, "startup+imports+load+exit") if any(s in res[n]["stages_s_median"] for n in names)]
+    for s in stages:
+        print(_fmt_row("  " + s, [f"{res[n]['stages_s_median'][s]:.3f}" if s in res[n]["stages_s_median"] else "-"
+                                  for n in names]))
+    for n in names:
+        if "warm" in res[n]:
+            print(_fmt_row(f"warm total ({n})", [f"{res[n]['warm']['total_s_median']:.3f}"]))
+    print(f"target: cold wall <= {TARGET_COLD_S} s")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--threads", type=int, default=None, help="torch / OpenCV threads (warm default 2; cold: not "
+                    "passed, the CLI's default)")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--cold", action="store_true", help="fresh process per repeat (see the module docstring)")
+    ap.add_argument("--reference", default=None, help="with --cold: a tree holding the reference stereo_unc")
+    ap.add_argument("--current", default=None, help="with --cold: run this tree instead of the installed code")
+    ap.add_argument("--warm-too", action="store_true", help="with --cold: also the warm numbers of each variant")
+    ap.add_argument("--warm-blocks", type=int, default=2, help="with --warm-too: child processes per variant")
+    ap.add_argument("--out", default=None)
+    ap.add_argument("--_warm-child", dest="warm_child", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.cold:
+        a.out = a.out or str(RESULTS / "predict_speed_cold.json")
+        cold(a)
+        return
+    res = _warm(a.weights, a.threads or 2, a.repeats)
+    if a.warm_child:
+        print(json.dumps(res))
+        return
+    from stereo_unc.io.atomic import atomic_write_text
+
+    atomic_write_text(Path(a.out or RESULTS / "predict_speed.json"), json.dumps(res, indent=2) + "\n", overwrite=True)
+    table = res["stages_s"]
+    for k in table:
         print(f"{k:10s} median {table[k]['median']:.3f} s  p90 {table[k]['p90']:.3f} s")
-    print(f"load {load_s:.2f} s; total median {table['total']['median']:.2f} s (target <= 3 s)")
+    print(f"load {res['load_s']:.2f} s; total median {table['total']['median']:.2f} s (target <= 3 s)")
 
 
 if __name__ == "__main__":

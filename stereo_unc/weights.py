@@ -1,8 +1,17 @@
 """Weights: named records in ``weights_spec/*.toml`` (torchvision-style), sha256-verified, loaded safely.
 
-A record names an architecture from the model registry, its config, the file (shipped inside the package
-under ``stereo_unc/weights/``), its sha256 and size, the measured metrics with the commands that measured them,
-the training recipe and the licence. ``sgbm`` is the classical comparator and has a record too (no file).
+A record names an architecture from the model registry, its config, the file, its sha256 and size, the measured
+metrics with the commands that measured them, the training recipe and the licence. ``sgbm`` is the classical
+comparator and has a record too (no file).
+
+Every record is kept, but not every file ships: a record's file is looked up in the package (``stereo_unc/weights/``,
+what the wheel holds: the default) first, then in the repository's top-level ``weights/`` folder (a checkout only:
+the earlier, non-default weights). A record whose file is in neither is *not installed*: loading it by name is a
+one-line :class:`WeightsNotInstalledError` that says where to get the file and to pass ``--weights PATH``. Shipping a
+new default is one file in ``stereo_unc/weights/`` plus its record with ``default = true``.
+
+The records are read from the repository's ``weights_spec/`` in a checkout, else from the copy the wheel carries in
+``stereo_unc/weights_spec/`` (a link to ``../weights_spec`` in the repository), or from ``$STEREO_UNC_WEIGHTS_SPEC``.
 
 Loading only ever uses ``torch.load(weights_only=True)``. A sha256 mismatch is an error, never a warning.
 Verified hashes are cached by (path, mtime, size) in ``~/.cache/stereo-unc/hashes.json``.
@@ -26,8 +35,23 @@ from torch import nn
 
 from stereo_unc.errors import WeightsError
 
-SPEC_DIR = Path(os.environ.get("STEREO_UNC_WEIGHTS_SPEC", Path(__file__).resolve().parents[1] / "weights_spec"))
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+_PACKAGE = Path(__file__).resolve().parent
+# the repository root when running from a checkout (editable install); None when installed from the wheel
+_CHECKOUT = _PACKAGE.parent if ((_PACKAGE.parent / "pyproject.toml").is_file()
+                                and (_PACKAGE.parent / "weights_spec").is_dir()) else None
+
+
+def _spec_dir() -> Path:
+    if os.environ.get("STEREO_UNC_WEIGHTS_SPEC"):
+        return Path(os.environ["STEREO_UNC_WEIGHTS_SPEC"])
+    if _CHECKOUT is not None:
+        return _CHECKOUT / "weights_spec"
+    return _PACKAGE / "weights_spec"  # the wheel's copy (package-data)
+
+
+SPEC_DIR = _spec_dir()
+WEIGHTS_DIR = _PACKAGE / "weights"  # shipped in the wheel
+REPO_WEIGHTS_DIR = _CHECKOUT / "weights" if _CHECKOUT is not None else None  # a checkout's non-shipped weights
 CACHE = Path(os.environ.get("STEREO_UNC_CACHE", Path.home() / ".cache" / "stereo-unc")) / "hashes.json"
 REQUIRED = ("name", "kind", "description", "licence")
 
@@ -48,7 +72,46 @@ class WeightsRecord:
 
     @property
     def path(self) -> Path | None:
-        return (WEIGHTS_DIR / self.file) if self.file else None
+        """Where the file is (:attr:`installed_path`), else where a shipped file would be."""
+        if not self.file:
+            return None
+        return self.installed_path or WEIGHTS_DIR / self.file
+
+    @property
+    def installed_path(self) -> Path | None:
+        """The file, looked up in the package first, then in the checkout's ``weights/``; None if in neither."""
+        if not self.file:
+            return None
+        for d in weights_dirs():
+            if (d / self.file).is_file():
+                return d / self.file
+        return None
+
+    @property
+    def location(self) -> str:
+        """``package``, ``repo weights/``, ``not installed``, or ``-`` (no file): for ``weights list``."""
+        if not self.file:
+            return "-"
+        p = self.installed_path
+        if p is None:
+            return "not installed"
+        return "package" if p.parent == WEIGHTS_DIR else "repo weights/"
+
+
+def weights_dirs() -> list[Path]:
+    """Where record files are looked for, in order."""
+    return [WEIGHTS_DIR] + ([REPO_WEIGHTS_DIR] if REPO_WEIGHTS_DIR is not None else [])
+
+
+class WeightsNotInstalledError(WeightsError):
+    """A record exists but its file is not installed (not shipped in the wheel, not in a checkout's weights/)."""
+
+
+def not_installed_message(record: WeightsRecord) -> str:
+    where = ", ".join(str(d) for d in weights_dirs())
+    return (f"weights {record.name!r}: the record exists but its file {record.file} is not installed (looked in "
+            f"{where}; only the default ships in the wheel): load it with --weights PATH/{record.file} (it is "
+            f"weights/{record.file} in the repository)")
 
 
 _FIELD_TYPES: dict[str, type | tuple[type, ...]] = {
@@ -83,8 +146,8 @@ def _parse_record(path: Path) -> WeightsRecord:
                 raise WeightsError(f"{path}: network weights record lacks {k}")
     f = known.get("file", "")
     if f and ("/" in f or "\\" in f or f in (".", "..") or "\0" in f):
-        raise WeightsError(f"{path}: weights record file {f!r} must be a plain file name inside "
-                           "stereo_unc/weights/")
+        raise WeightsError(f"{path}: weights record file {f!r} must be a plain file name (looked up in "
+                           "stereo_unc/weights/, then the repository's weights/)")
     sha = known.get("sha256", "")
     if sha and (len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha)):
         raise WeightsError(f"{path}: weights record sha256 must be 64 lower-case hex digits")
@@ -154,9 +217,9 @@ def verify(record: WeightsRecord) -> str:
     """Check the record's file against its sha256; returns the digest. Mismatch or absence is an error."""
     if record.kind != "network":
         return ""
-    path = record.path
-    if path is None or not path.is_file():
-        raise WeightsError(f"weights file of {record.name!r} is missing: {path}")
+    path = record.installed_path
+    if path is None:
+        raise WeightsNotInstalledError(not_installed_message(record))
     digest = _cached_hash(path)
     if digest != record.sha256:
         raise WeightsError(f"weights file {path} does not match the sha256 of record {record.name!r} "
@@ -291,9 +354,10 @@ def load_weights(spec: str) -> LoadedWeights:
         return LoadedWeights(None, rec.name, "", rec.name,
                              {"format": "classical", "pad_left": bool(rec.config.get("pad_left", False))})
     digest = verify(rec)
-    obj = _load_file(rec.path)
+    path = rec.installed_path
+    obj = _load_file(path)
     if is_ours(obj):
-        model = _build_from_ours(obj, str(rec.path))
+        model = _build_from_ours(obj, str(path))
     else:
         from stereo_unc.models.sttr.checkpoint import load_sttr_checkpoint
 

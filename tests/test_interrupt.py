@@ -26,7 +26,9 @@ from stereo_unc.io.pfm import read_pfm
 from stereo_unc.training.checkpoint import FORMAT, save_atomic
 
 torch.set_num_threads(1)
-H, W, N = 64, 96, 10
+# N pairs of about 0.1 s each: the signals go after 2 more finished pairs, and the test needs the batch still
+# running then; 24 leaves it seconds of slack on a loaded machine (a stalled test process, not a fast child)
+H, W, N = 64, 96, 24
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +64,16 @@ def _start(batch: dict[str, Path], out: Path, *extra: str) -> subprocess.Popen[s
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
+def _communicate(proc: subprocess.Popen[str], timeout: float) -> str:
+    """stderr of ``proc`` once it exits; killed (never left running for a later test) if it does not in time."""
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+
+
 def _sidecars(out: Path) -> int:
     return len([p for p in out.glob("*.json") if not p.name.startswith(".")]) if out.is_dir() else 0
 
@@ -77,8 +89,7 @@ def _kill_when(proc: subprocess.Popen[str], out: Path, at_least: int, sig: int, 
         time.sleep(0.005)
     assert proc.poll() is None, "the batch finished before it could be interrupted; use more pairs"
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    return err
+    return _communicate(proc, 60)
 
 
 def check_complete(out: Path, allow_temporaries: bool) -> tuple[int, int]:
@@ -122,7 +133,7 @@ def test_killed_batch_then_resume(batch, tmp_path):
     assert done_int + 2 <= done_kill < N
     # 3. resume again: finishes the rest (redoing a half-written pair), skips the complete ones
     proc = _start(batch, out, "--skip-existing")
-    _, err = proc.communicate(timeout=120)
+    err = _communicate(proc, 240)
     assert proc.returncode == 0, err
     assert f"{N - done_kill} done, {done_kill} skipped, 0 failed" in err
     done, files = check_complete(out, allow_temporaries=False)

@@ -1,4 +1,7 @@
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +26,11 @@ def test_sgbm_end_to_end(tmp_path, pair_files, capsys):
     assert run(["predict", str(lp), str(rp), "-o", str(out), "--weights", "sgbm", "--format", "kitti-png",
                 "--format", "npy", "--max-disp", "32"]) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(["scene_left.json", "scene_left_disp.pfm", "scene_left_disp_color.png",
-                            "scene_left_disp_kitti.png", "scene_left_disp.npy", "scene_left_panel.png"])
+    expected = ["scene_left.json", "scene_left_disp.pfm", "scene_left_disp_color.png", "scene_left_disp_kitti.png",
+                "scene_left_disp.npy", "scene_left_panel.png"]
+    assert set(expected) <= set(names)
+    # SGBM's uncertainty is its left-right check (aleatoric slot, epistemic 0)
+    assert "scene_left_aleatoric.tiff" in names and all("component" not in n for n in names)
     d = read_pfm(out / "scene_left_disp.pfm")
     assert d.shape == (96, 160) and np.isfinite(d).all() and (d >= 0).all()
     rec = json.loads((out / "scene_left.json").read_text())
@@ -165,3 +171,80 @@ def test_batch_equals_one_by_one(tmp_path, tiny_checkpoint, capsys):
     assert rec["weights"]["K"] == 3 and rec["batch"]["size"] == 2
     assert json.loads((tmp_path / "two" / "p2.json").read_text())["batch"] is None  # last pair alone
     assert run(base + ["-o", str(tmp_path / "bad"), "--batch", "0"]) == 2
+
+
+def _py(code: str, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    e = dict(os.environ, **(env or {}))
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, env=e, timeout=300)
+
+
+def test_only_the_command_run_is_imported_and_help_lists_all():
+    r = _py("import sys\nfrom stereo_unc.cli import app\napp._register(['predict', 'a', 'b'])\n"
+            "print(sorted(m for m in ('torch', 'rich', 'cv2', 'stereo_unc.cli.eval_cmd', 'stereo_unc.cli.train') "
+            "if m in sys.modules))")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]"  # predict's heavy imports happen when it runs, the other commands not at all
+    r = _py("from stereo_unc.cli import app\napp._register(['eval'])\napp._register(['--help'])\n"
+            "print([c.name for c in app.app.registered_commands] + [g.name for g in app.app.registered_groups])")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["['predict',", "'train',", "'eval',", "'profile',", "'weights',", "'synth']"]
+
+
+def test_record_has_process_and_write_times(tmp_path, pair_files, tiny_checkpoint, capsys):
+    lp, rp = pair_files
+    out, rec_path = tmp_path / "o", tmp_path / "rec.json"
+    assert run(["predict", str(lp), str(rp), "-o", str(out), "--weights", str(tiny_checkpoint), "--max-disp", "32",
+                "--json", str(rec_path)]) == 0
+    rec = json.loads(rec_path.read_text())
+    t = rec["timings_s"]
+    assert {"imports", "load", "read", "network", "total", "write"} <= set(t) and t["load"] > 0
+    if sys.platform.startswith("linux"):
+        assert t["startup"] > 0
+    side = json.loads((out / "scene_left.json").read_text())["timings_s"]
+    assert 0 < side["write"] <= t["write"]  # the sidecar's own: every file but itself
+    assert {k: v for k, v in side.items() if k != "write"} == {k: v for k, v in t.items() if k != "write"}
+
+
+def test_console_script_exits_at_once_with_the_right_status(tmp_path, pair_files):
+    lp, rp = pair_files
+    out = tmp_path / "o"
+    code = "import sys\nfrom stereo_unc.cli.app import main\nsys.argv = ['stereo-unc', *sys.argv[1:]]\nmain()\n" \
+           "print('teardown skipped: never printed')"
+    base = ["predict", str(lp), str(rp), "-o", str(out), "--weights", "sgbm", "--max-disp", "32"]
+    r = _py(code, *base)
+    assert r.returncode == 0, r.stderr
+    assert "wrote" in r.stderr and (out / "scene_left_disp.pfm").is_file()
+    assert "never printed" not in r.stdout  # os._exit after the command
+    r = _py(code, *base)  # outputs exist: a user error, its own exit code, still the one-line message
+    assert r.returncode == 6 and "exists" in r.stderr, (r.returncode, r.stderr)
+    r = _py(code, *base, "--overwrite", env={"STEREO_UNC_FAST_EXIT": "0"})
+    assert r.returncode == 0 and "never printed" in r.stdout  # turned off: main() returns as before
+
+
+def test_pair_files_do_not_depend_on_write_threads(tmp_path, small_pair):
+    from stereo_unc.io import writers
+
+    left, _, disp = small_pair
+    rng = np.random.default_rng(0)
+    ale = rng.uniform(0.1, 9, disp.shape).astype(np.float32)
+    o = writers.PairOutputs(stem="s", disparity=disp.astype(np.float32), left=left, aleatoric=ale,
+                            epistemic=ale / 3, components=rng.integers(0, 20, disp.shape).astype(np.int16),
+                            occlusion=rng.uniform(0, 1, disp.shape).astype(np.float32), depth=ale,
+                            points=rng.uniform(0, 9, (50, 6)).astype(np.float32), formats=writers.FORMATS,
+                            max_disp=32.0)
+    files = writers.plan_outputs(o, tmp_path)
+    one = writers.encode_pair_outputs(o, files, threads=1)
+    assert set(one) == set(files)
+    assert one == writers.encode_pair_outputs(o, files, threads=4)
+    pics = writers.render_pictures(o)
+    assert set(pics) == {"disparity_color", "aleatoric_color", "epistemic_color", "components_color", "panel"}
+    from stereo_unc.io.images import read_image_raw
+
+    for role, img in pics.items():  # the PNGs hold exactly the rendered pictures
+        (tmp_path / "p.png").write_bytes(one[role])
+        assert np.array_equal(read_image_raw(tmp_path / "p.png")[..., ::-1], img), role
+    from stereo_unc.io.tiff import encode_tiff, read_tiff, write_tiff
+
+    write_tiff(tmp_path / "t.tiff", ale, {"a": 1}, compression=None)
+    assert (tmp_path / "t.tiff").read_bytes() == encode_tiff(ale, {"a": 1}, compression=None)
+    assert np.array_equal(read_tiff(tmp_path / "t.tiff")[0], ale)

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from stereo_unc.inference.predictor import Predictor
-from stereo_unc.inference.tiling import plan_bands, rows_for_budget, run_bands
+from stereo_unc.inference.tiling import _weights, band_order, plan_bands, rows_for_budget, run_bands
 
 
 def test_bands_cover_every_row_once_by_core():
@@ -19,6 +19,55 @@ def test_blend_of_a_smooth_map_is_exact():
     full = np.linspace(0, 1, h)[:, None] * np.ones((1, 7))
     out = run_bands(lambda b: {"x": full[b.y0:b.y1]}, h, 48, overlap=16)
     assert np.allclose(out["x"], full, atol=1e-6)
+
+
+def test_tallest_band_first_then_top_to_bottom():
+    bands = plan_bands(300, 64, overlap=40)
+    order = band_order(bands)
+    assert sorted(order) == list(range(len(bands)))
+    heights = [b.y1 - b.y0 for b in bands]
+    assert heights[order[0]] == max(heights) and order[0] == heights.index(max(heights))
+    assert order[1:] == sorted(order[1:])
+    assert band_order(plan_bands(50, 64)) == [0]
+
+
+def _blend_top_to_bottom(fn, height, rows, overlap, discrete):
+    """The blend as it was before bands were reordered: the reference for bit-identical results."""
+    acc, wsum, best_w = {}, np.zeros(height), np.full(height, -1.0)
+    for b in plan_bands(height, rows, overlap):
+        maps, w, sl = fn(b), _weights(b, height, overlap), slice(b.y0, b.y1)
+        take = w > best_w[sl]
+        for k, a in maps.items():
+            if k not in acc:
+                acc[k] = np.zeros((height, *a.shape[1:]), dtype=a.dtype if k in discrete else np.float64)
+            if k in discrete:
+                acc[k][sl][take] = a[take]
+            else:
+                acc[k][sl] += a * w.reshape(-1, *([1] * (a.ndim - 1)))
+        best_w[sl] = np.maximum(best_w[sl], w)
+        wsum[sl] += w
+    return {k: a if k in discrete else (a / wsum.reshape(-1, *([1] * (a.ndim - 1)))).astype(np.float32)
+            for k, a in acc.items()}
+
+
+@pytest.mark.parametrize("height,rows,overlap", [(300, 64, 40), (1000, 128, 192), (97, 16, 48), (64, 64, 48)])
+def test_blend_is_bit_identical_to_top_to_bottom(height, rows, overlap):
+    calls = []
+
+    def fn(b):  # different values per band (as a network's are), a discrete map with ties, a trailing axis
+        calls.append(b)
+        r = np.random.default_rng(b.y0 * 7 + b.y1)
+        n = b.y1 - b.y0
+        return {"d": r.standard_normal((n, 9)).astype(np.float32), "v": r.uniform(0, 5, (n, 9, 2)).astype(np.float32),
+                "components": r.integers(0, 3, (n, 9)).astype(np.int16)}
+
+    got = run_bands(fn, height, rows, overlap, discrete=("components",))
+    bands = plan_bands(height, rows, overlap)
+    assert calls == [bands[i] for i in band_order(bands)]  # the tallest first
+    ref = _blend_top_to_bottom(fn, height, rows, overlap, ("components",))
+    assert set(got) == set(ref)
+    for k in ref:
+        assert got[k].dtype == ref[k].dtype and np.array_equal(got[k], ref[k]), k
 
 
 def test_rows_for_budget():

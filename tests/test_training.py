@@ -1,5 +1,6 @@
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,9 @@ import torch
 from stereo_unc.training.config import load_config
 from stereo_unc.training.loop import train
 
+# torchrun --standalone: a c10d rendezvous on localhost:0, so the OS picks a free port for each run (no fixed
+# --master_port to collide with another test, another checkout's test run, or a port in TIME_WAIT)
+TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
 TINY = ["data.height=64", "data.width=96", "data.max_disp=16", "optim.batch=1", "data.workers=0",
         "data.val_size=0", "model.config.K=3", "model.config.width=8", "model.config.levels=3",
         "run.log_every=1", "run.threads=1", "optim.warmup=2"]
@@ -17,6 +21,31 @@ TINY = ["data.height=64", "data.width=96", "data.max_disp=16", "optim.batch=1", 
 
 def _state(run: Path) -> dict:
     return torch.load(run / "last.pt", weights_only=True)
+
+
+def _start(args: list[str], env: dict) -> subprocess.Popen[str]:
+    """Start ``args`` in its own session, so :func:`_reap` can end it together with torchrun's workers."""
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)
+
+
+def _reap(proc: subprocess.Popen[str]) -> None:
+    """Leave nothing behind: SIGKILL the session (launcher and workers) if anything of it is still running."""
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    proc.communicate()
+
+
+def _run(args: list[str], env: dict, timeout: float) -> tuple[int, str]:
+    """``subprocess.run`` for torchrun: on a timeout the workers are killed too (run() kills only the launcher)."""
+    proc = _start(args, env)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+        return proc.returncode, err
+    finally:
+        _reap(proc)
 
 
 def test_resume_is_exact(tmp_path):
@@ -60,38 +89,50 @@ def test_run_dir_named_like_a_bundled_config_does_not_shadow_it(tmp_path, monkey
 
 
 def test_torchrun_two_cpu_processes_identical_weights(tmp_path):
-    args = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29533",
-            "-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(tmp_path / "ddp"),
-            "--max-steps", "2", "--json", str(tmp_path / "summary.json")]
+    args = TORCHRUN + ["-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(tmp_path / "ddp"),
+                       "--max-steps", "2", "--json", str(tmp_path / "summary.json")]
     for o in TINY:
         args += ["--set", o]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run(args, capture_output=True, text=True, timeout=240, env=env)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc, err = _run(args, env, timeout=240)
+    assert rc == 0, err[-2000:]  # a rank that aborts at exit (-6) fails this
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["ranks_identical"] is True
     assert _state(tmp_path / "ddp")["step"] == 2
 
 
 def test_stop_request_first_signal_flags_second_raises():
-    import signal as sig
-
     from stereo_unc.training.loop import StopRequest
 
-    before = sig.getsignal(sig.SIGTERM)
+    before = signal.getsignal(signal.SIGTERM)
     with StopRequest() as stop:
         assert not stop.stop(1, torch.device("cpu"))
-        os.kill(os.getpid(), sig.SIGTERM)
-        assert stop.stop(1, torch.device("cpu")) and stop.signum == sig.SIGTERM
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.stop(1, torch.device("cpu")) and stop.signum == signal.SIGTERM
         with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), sig.SIGINT)
-    assert sig.getsignal(sig.SIGTERM) is before
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_stop_request_under_ddp_decides_by_the_all_reduced_flag_only(monkeypatch):
+    """A signal that lands right after the stop flag's all-reduce must not stop this rank alone (the other ranks
+    reduced a 0 and train on: a hang); it stops every rank at the next step."""
+    from stereo_unc.training import loop
+
+    def all_reduce_then_signalled(flag, op=None):  # the other rank contributed 0; then SIGTERM arrives here
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    cpu = torch.device("cpu")
+    with loop.StopRequest() as stop:
+        monkeypatch.setattr(loop.dist, "all_reduce", all_reduce_then_signalled)
+        assert not stop.stop(2, cpu) and stop.signum == signal.SIGTERM  # this step: go on, like the other rank
+        monkeypatch.setattr(loop.dist, "all_reduce", lambda flag, op=None: None)  # now this rank sends it
+        assert stop.stop(2, cpu) and stop.signum == signal.SIGTERM
 
 
 def _train_then_sigterm(launcher: list[str], run: Path, summary: Path) -> tuple[list[str], dict, str, int]:
     """Start an endless tiny training run (``launcher`` + ``train ...``), SIGTERM it once 3 steps are logged.
-    Returns its args, its env, its stderr and its exit code."""
-    import signal as sig
+    Returns its args, its env, its stderr and its exit code. Whatever the outcome, nothing of it keeps running."""
     import time
 
     args = launcher + ["-m", "stereo_unc", "train", "--config", "hybrid-sgbm", "--run-dir", str(run),
@@ -99,15 +140,19 @@ def _train_then_sigterm(launcher: list[str], run: Path, summary: Path) -> tuple[
     for o in TINY + ["optim.total_steps=100000", "run.ckpt_minutes=1000"]:
         args += ["--set", o]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-    log = run / "log.jsonl"
-    t0 = time.time()
-    while time.time() - t0 < 180 and (not log.exists() or len(log.read_text().splitlines()) < 3):
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        time.sleep(0.2)
-    proc.send_signal(sig.SIGTERM)
-    _, err = proc.communicate(timeout=180)
-    return args, env, err, proc.returncode
+    proc = _start(args, env)
+    try:
+        log = run / "log.jsonl"
+        t0 = time.monotonic()
+        while not log.exists() or len(log.read_text().splitlines()) < 3:  # a step count, not a time
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.monotonic() - t0 < 300, "no 3 training steps logged in 300 s"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)  # to the launcher only (torchrun passes it on)
+        _, err = proc.communicate(timeout=300)
+        return args, env, err, proc.returncode
+    finally:
+        _reap(proc)
 
 
 def _last_logged_step(run: Path) -> int:
@@ -124,19 +169,19 @@ def test_sigterm_saves_a_checkpoint_at_the_current_step_and_resumes(tmp_path):
     assert _state(run)["step"] == last >= 3  # saved at the step it stopped on (the periodic save never ran)
     assert sorted(p.name for p in run.iterdir()) == ["last.pt", "log.jsonl"]  # no temporaries
     assert json.loads((tmp_path / "summary.json").read_text())["interrupted"] == "SIGTERM"
-    r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
-    assert r.returncode == 6 and "exists" in r.stderr and _state(run)["step"] == last  # before training
+    rc, err = _run(args + ["--max-steps", "1"], env, timeout=240)
+    assert rc == 6 and "exists" in err and _state(run)["step"] == last  # before training
     args[args.index("--json") + 1] = str(tmp_path / "summary2.json")
-    r = subprocess.run(args + ["--max-steps", "1"], capture_output=True, text=True, timeout=120, env=env)
-    assert r.returncode == 0, r.stderr[-2000:]
+    rc, err = _run(args + ["--max-steps", "1"], env, timeout=240)
+    assert rc == 0, err[-2000:]
     assert _state(run)["step"] == last + 1
 
 
 def test_sigterm_to_torchrun_stops_every_rank_at_one_step(tmp_path):
     run = tmp_path / "ddp"
-    launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29534"]
     # torchrun's agent passes SIGTERM on to both workers (and exits 1 itself)
-    _, _, err, _ = _train_then_sigterm(launcher, run, tmp_path / "summary.json")
+    _, _, err, _ = _train_then_sigterm(TORCHRUN, run, tmp_path / "summary.json")
+    assert (tmp_path / "summary.json").is_file(), err[-3000:]
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["interrupted"] == "SIGTERM" and summary["ranks_identical"] is True, err[-2000:]
     assert _state(run)["step"] == summary["step"] == _last_logged_step(run) >= 3

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import os
 import sys
+import time
 from pathlib import Path
 
 import typer
 
-from stereo_unc.cli.common import JSON_HELP, check_json_target, emit_json, err_console
+from stereo_unc.cli.common import JSON_HELP, check_json_target, emit_json
 
 
 def predict(
@@ -45,62 +47,125 @@ def predict(
     json_path: str = typer.Option(None, "--json", help=JSON_HELP),
 ) -> None:
     """Predict disparity, aleatoric / epistemic uncertainty and the component map; write raw and coloured files."""
-    from stereo_unc.errors import StereoUncError
-    from stereo_unc.inference import pairs as P
-    from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
+    t_cmd = time.perf_counter()
+    startup = process_age()
+    from stereo_unc.cli.app import prefault_heap
 
-    check_json_target(json_path, overwrite)
-    if batch < 1:
-        from stereo_unc.errors import OptionError
+    # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
+    heap_ready = prefault_heap(prefault_bytes(left, weights, device))
+    try:
+        from stereo_unc.errors import StereoUncError
+        from stereo_unc.inference import pairs as P
+        from stereo_unc.inference.predictor import Predictor
+        from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
 
-        raise OptionError(f"--batch must be >= 1, got {batch}")
-    found = P.find_pairs(left, right, pairs, match)
-    stems_all = P.unique_stems(found)
-    selected = P.shard(list(zip(found, stems_all, strict=True)), shard)  # type: ignore[arg-type]
-    todo = [p for p, _ in selected]
-    stems = [s for _, s in selected]
-    check_sizes(todo)
-    cal = load_calib(calib)
-    if cal is not None and max_disp is None and cal.ndisp:
-        max_disp = int(cal.ndisp)
-    opts = PredictOptions(out_dir=out, max_disp=max_disp, scale=scale, formats=tuple(formats),
-                          mask_occluded=mask_occluded, confidence_density=confidence_density, calib=cal,
-                          focal=focal, baseline_m=baseline, doffs=doffs, overwrite=overwrite,
-                          skip_existing=skip_existing, fail_fast=fail_fast, max_memory_gb=max_memory, tile=tile,
-                          batch=batch)
-    predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
-    show = sys.stderr.isatty() and json_path != "-"
-    records = []
-    if show and len(todo) > 1:
-        from rich.progress import Progress
+        process: dict[str, float] = {} if startup is None else {"startup": startup}
+        process["imports"] = time.perf_counter() - t_cmd
 
-        with Progress(console=err_console, transient=True) as prog:
-            task = prog.add_task("predict", total=len(todo))
-            records = predict_pairs(predictor, todo, stems, opts, on_done=lambda r: prog.advance(task))
-    else:
-        records = predict_pairs(predictor, todo, stems, opts)
-    failed = [r for r in records if r.get("status") == "failed"]
-    if json_path:
-        emit_json(records if len(records) != 1 else records[0], json_path, overwrite)
-    if json_path != "-":
-        done = sum(r.get("status") == "ok" for r in records)
-        skipped = sum(r.get("status") == "skipped" for r in records)
-        if len(records) == 1 and records[0].get("status") == "ok":
-            r = records[0]
-            secs = r["timings_s"].get("total", 0)
-            print(f"wrote {len(r['files']) + 1} files to {out} ({secs:.2f} s)", file=sys.stderr)
-        elif len(records) > 1:
-            for r in failed:
-                print(f"failed: {r['inputs']['left']}: {r['error']}", file=sys.stderr)
-            print(f"{done} done, {skipped} skipped, {len(failed)} failed -> {out}", file=sys.stderr)
-    if failed:
-        first = failed[0]
-        msg = first["error"] if len(records) == 1 else \
-            f"{len(failed)} of {len(records)} pairs failed (first: {first['error']})"
-        err = StereoUncError(msg)
-        err.exit_code = int(first.get("exit_code", 1))
-        raise err
+        check_json_target(json_path, overwrite)
+        if batch < 1:
+            from stereo_unc.errors import OptionError
+
+            raise OptionError(f"--batch must be >= 1, got {batch}")
+        found = P.find_pairs(left, right, pairs, match)
+        stems_all = P.unique_stems(found)
+        selected = P.shard(list(zip(found, stems_all, strict=True)), shard)  # type: ignore[arg-type]
+        todo = [p for p, _ in selected]
+        stems = [s for _, s in selected]
+        check_sizes(todo)
+        cal = load_calib(calib)
+        if cal is not None and max_disp is None and cal.ndisp:
+            max_disp = int(cal.ndisp)
+        opts = PredictOptions(out_dir=out, max_disp=max_disp, scale=scale, formats=tuple(formats),
+                              mask_occluded=mask_occluded, confidence_density=confidence_density, calib=cal,
+                              focal=focal, baseline_m=baseline, doffs=doffs, overwrite=overwrite,
+                              skip_existing=skip_existing, fail_fast=fail_fast, max_memory_gb=max_memory, tile=tile,
+                              batch=batch, process_timings=process)
+        t = time.perf_counter()
+        predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
+        process["load"] = time.perf_counter() - t
+        heap_ready()  # before any pair is decoded: the first tensors reuse the paged-in heap
+        show = sys.stderr.isatty() and json_path != "-"
+        records = []
+        if show and len(todo) > 1:
+            from rich.progress import Progress
+
+            from stereo_unc.cli.common import err_console
+
+            with Progress(console=err_console, transient=True) as prog:
+                task = prog.add_task("predict", total=len(todo))
+                records = predict_pairs(predictor, todo, stems, opts, on_done=lambda r: prog.advance(task))
+        else:
+            records = predict_pairs(predictor, todo, stems, opts)
+        failed = [r for r in records if r.get("status") == "failed"]
+        if json_path:
+            emit_json(records if len(records) != 1 else records[0], json_path, overwrite)
+        if json_path != "-":
+            done = sum(r.get("status") == "ok" for r in records)
+            skipped = sum(r.get("status") == "skipped" for r in records)
+            if len(records) == 1 and records[0].get("status") == "ok":
+                r = records[0]
+                secs = r["timings_s"].get("total", 0)
+                print(f"wrote {len(r['files']) + 1} files to {out} ({secs:.2f} s)", file=sys.stderr)
+            elif len(records) > 1:
+                for r in failed:
+                    print(f"failed: {r['inputs']['left']}: {r['error']}", file=sys.stderr)
+                print(f"{done} done, {skipped} skipped, {len(failed)} failed -> {out}", file=sys.stderr)
+        if failed:
+            first = failed[0]
+            msg = first["error"] if len(records) == 1 else \
+                f"{len(failed)} of {len(records)} pairs failed (first: {first['error']})"
+            err = StereoUncError(msg)
+            err.exit_code = int(first.get("exit_code", 1))
+            raise err
+    finally:
+        heap_ready()  # idempotent: also when the command fails before its first pair
+
+
+#: heap paged in ahead of the first prediction, per pixel of its left image (the default allocates ~1.7 KB per
+#: pixel of fresh heap in its first 741x497 prediction); not done above PREFAULT_MAX_BYTES
+PREFAULT_BYTES_PER_PX = 1200
+PREFAULT_MAX_BYTES = 768 << 20
+
+
+def prefault_bytes(left: str | None, weights: str, device: str) -> int:
+    """How much heap to page in ahead of the first prediction (stereo_unc.cli.app.prefault_heap): from the PNG
+    header of ``left`` when it is one PNG file (0 for anything else, SGBM and other devices, and images that
+    would need more than :data:`PREFAULT_MAX_BYTES`), at most an eighth of the memory available now."""
+    if not left or weights == "sgbm" or device != "cpu":
+        return 0
+    try:
+        with open(left, "rb") as f:
+            head = f.read(24)
+    except OSError:
+        return 0
+    if len(head) < 24 or not head.startswith(b"\x89PNG\r\n\x1a\n") or head[12:16] != b"IHDR":
+        return 0
+    import struct
+
+    w, h = struct.unpack(">II", head[16:24])
+    want = PREFAULT_BYTES_PER_PX * w * h
+    if want > PREFAULT_MAX_BYTES:  # a large image: tiled, its bands' heap is reused anyway, one band is little gain
+        return 0
+    try:
+        with open("/proc/meminfo") as f:
+            avail = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))
+        want = min(want, avail // 8)
+    except (OSError, StopIteration, ValueError, IndexError):
+        return 0
+    return int(want)
+
+
+def process_age() -> float | None:
+    """Seconds since this process started (Linux: /proc, 10 ms resolution; None elsewhere): the interpreter's
+    start-up, the CLI's imports and argument parsing before a command runs."""
+    try:
+        with open("/proc/self/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        start = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # field 22, starttime, in clock ticks after boot
+        return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - start)
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 def register(app: typer.Typer) -> None:

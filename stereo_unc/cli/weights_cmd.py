@@ -14,6 +14,10 @@ weights_app = typer.Typer(help="List, show and verify the weights records (weigh
 def _as_dict(rec) -> dict:  # noqa: ANN001 - a WeightsRecord
     d = {k: getattr(rec, k) for k in rec.__dataclass_fields__ if k != "data"}
     d.update(rec.data)
+    if rec.file:
+        p = rec.installed_path
+        d["installed"] = p is not None
+        d["installed_path"] = str(p) if p is not None else None
     return d
 
 
@@ -32,13 +36,24 @@ def list_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) -> N
         if json_path == "-":
             return
     t = Table(title="weights")
-    t.add_column("name", no_wrap=True, overflow="fold")  # names are what users type: never elide them
-    for c in ("architecture", "params", "size", "default"):
-        t.add_column(c, no_wrap=True)
+    # names are what users type: never elide them (the other columns give way on a narrow terminal)
+    t.add_column("name", no_wrap=True, overflow="fold", min_width=max((len(n) for n in recs), default=4))
+    for c in ("architecture", "params", "MB", "default"):
+        t.add_column(c, overflow="ellipsis")
+    t.add_column("installed", no_wrap=True, min_width=8)  # package / weights/ / no
+    where = {"package": "package", "repo weights/": "weights/", "not installed": "no", "-": "-"}
     for r in recs.values():  # classical records have no architecture: say what they are instead
         t.add_row(r.name, r.architecture or r.kind, str(r.data.get("params", "-")),
-                  f"{r.size_bytes / 1e6:.2f} MB" if r.size_bytes else "-", "yes" if r.default else "")
+                  f"{r.size_bytes / 1e6:.2f}" if r.size_bytes else "-", "yes" if r.default else "",
+                  where[r.location])
     console.print(t)
+    notes = ["installed: package = shipped in the wheel (stereo_unc/weights/)"]
+    if any(r.location == "repo weights/" for r in recs.values()):
+        notes.append("weights/ = the repository's weights/ folder (a checkout only)")
+    if any(r.location == "not installed" for r in recs.values()):
+        notes.append("no = record kept, file not installed: load it with --weights PATH/FILE.pt (weights/ in the "
+                     "repository)")
+    console.print("; ".join(notes), markup=False, highlight=False)
     a = Table(title="architectures (untrained; --weights takes a name above or a checkpoint)")
     a.add_column("name", no_wrap=True)
     a.add_column("family")
@@ -68,25 +83,31 @@ def show_cmd(name: str = typer.Argument(..., help="Weights record name (or 'defa
 
 @weights_app.command("verify")
 def verify_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) -> None:
-    """Check every network record's file against its sha256 (a mismatch is an error)."""
+    """Check every installed network record's file against its sha256 (a mismatch is an error); records whose file
+    is not installed are skipped with a note."""
     from stereo_unc.errors import WeightsError
-    from stereo_unc.weights import records, sha256_file, verify
+    from stereo_unc.weights import records, verify
 
     results, bad = [], []
     for r in records().values():
         if r.kind != "network":
             continue
+        p = r.installed_path
+        if p is None:
+            results.append({"name": r.name, "ok": None, "skipped": "not installed", "file": r.file})
+            continue
         try:
-            digest = sha256_file(r.path) if r.path and r.path.is_file() else ""
-            verify(r)
-            results.append({"name": r.name, "ok": True, "sha256": digest})
+            results.append({"name": r.name, "ok": True, "sha256": verify(r), "path": str(p)})
         except WeightsError as e:
-            results.append({"name": r.name, "ok": False, "error": str(e)})
+            results.append({"name": r.name, "ok": False, "error": str(e), "path": str(p)})
             bad.append(str(e))
     emit_json(results, json_path)
     if json_path != "-":
         for x in results:
-            console.print(f"{'ok ' if x['ok'] else 'BAD'} {x['name']}", markup=False)
+            if x["ok"] is None:
+                console.print(f"--  {x['name']} (not installed: skipped)", markup=False)
+            else:
+                console.print(f"{'ok ' if x['ok'] else 'BAD'} {x['name']}", markup=False)
     if bad:
         raise WeightsError(bad[0])
 

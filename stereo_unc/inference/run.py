@@ -45,29 +45,17 @@ class PredictOptions:
     tile: int | None = None  # force tiling in bands of this many rows
     batch: int = 1  # pairs per network pass (same-size pairs only)
     command: str = field(default_factory=lambda: " ".join(shlex.quote(a) for a in sys.argv))
+    #: once-per-process seconds put first in every pair's ``timings_s`` (the CLI's: ``startup``, from the process
+    #: start to the command, ``imports`` of the inference stack, ``load`` of the weights)
+    process_timings: dict[str, float] | None = None
 
 
 def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the file header only (Pillow), falling back to a full decode."""
-    try:
-        import warnings
+    """(width, height) from the file header only (stereo_unc.io.images.image_size), falling back to a full
+    decode."""
+    from stereo_unc.io.images import image_size as header_size
 
-        from PIL import Image
-
-        old_limit = Image.MAX_IMAGE_PIXELS
-        Image.MAX_IMAGE_PIXELS = None  # only the header is read: a huge image must reach the memory check
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                with Image.open(path) as im:
-                    return im.size
-        finally:
-            Image.MAX_IMAGE_PIXELS = old_limit
-    except Exception:  # noqa: BLE001 - unreadable headers are reported by the real reader later
-        from stereo_unc.io.images import read_image
-
-        a = read_image(path)
-        return a.shape[1], a.shape[0]
+    return header_size(path)
 
 
 def check_sizes(pairs: list[tuple[Path, Path]]) -> None:
@@ -203,26 +191,27 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     available now)."""
     from stereo_unc.inference.tiling import DEFAULT_OVERLAP, rows_for_budget
 
+    ov = predictor.tile_overlap if predictor.model is not None else 0
+    forced = TilePlan(opts.tile, ov) if opts.tile else None
     try:
         w, h = image_size(left_path)
     except StereoUncError:
-        return opts.tile  # unreadable: read_pair reports it
+        return forced  # unreadable: read_pair reports it
     limit, src = memory_limit(opts.max_memory_gb, str(predictor.device))
     if opts.max_memory_gb is None and not os.environ.get(MEMORY_ENV):
         default = int(DEFAULT_MAX_MEMORY_GB * 2**30)
         limit, src = (default, "default 4 GB") if limit is None or limit > default else (limit, src)
     if limit is None:
-        return opts.tile
+        return forced
 
     def need(width: int, height: int) -> int:
         return estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
 
-    ov = predictor.tile_overlap if predictor.model is not None else 0
     if opts.tile:
         if need(w, min(h, opts.tile + 2 * ov)) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}): a band of {opts.tile} rows needs about "
                                 f"{_gb(need(w, opts.tile + 2 * ov))}, more than the {_gb(limit)} allowed ({src})")
-        return TilePlan(opts.tile, ov)
+        return TilePlan(opts.tile, ov, limit)
     if predictor.model is None:  # SGBM: no tiling, refuse if it cannot fit
         if need(w, h) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}) needs about {_gb(need(w, h))} of memory, more than the "
@@ -238,7 +227,7 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     if rows is None:
         raise ResourceError(f"{left_path} ({w}x{h}) does not fit in {_gb(limit)} ({src}) even in bands of 64 rows; "
                             "use --scale < 1 or raise --max-memory")
-    return None if rows >= h else TilePlan(rows, ov)
+    return None if rows >= h else TilePlan(rows, ov, limit)
 
 
 def _gb(n: int) -> str:
@@ -313,9 +302,15 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     """Predict one pair and write its outputs; returns the sidecar record. ``done``: (left, right, prediction,
     read seconds) already computed by a batch."""
     if done is None:
+        from stereo_unc.inference.tiling import memory_budget, release_if_over
+
         left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
-        pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
-                                 tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None)
+        with memory_budget(tile.budget if tile else None):
+            pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
+                                     tile_rows=tile.rows if tile else None,
+                                     tile_overlap=tile.overlap if tile else None)
+        if tile is not None:  # the writer's threads cannot reuse the bands' free heap: give it back when large
+            release_if_over(tile.budget)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)
@@ -342,7 +337,8 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
                     "mask_occluded": opts.mask_occluded, "confidence_density": opts.confidence_density,
                     "calib": bool(opts.calib)},
         "command": opts.command,
-        "timings_s": {"read": round(t_read, 4), **pred.meta.get("timings_s", {})},
+        "timings_s": {**{k: round(v, 4) for k, v in (opts.process_timings or {}).items()}, "read": round(t_read, 4),
+                      **pred.meta.get("timings_s", {})},
         "outputs": pred.meta.get("outputs", []),
         "notes": pred.meta.get("notes", []),
         "units": {"disparity": "px, left view, +inf = no value", "aleatoric": "px^2", "epistemic": "px^2",
@@ -366,7 +362,9 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
 
 
 def _range(a: np.ndarray) -> list[float] | None:
-    f = a[np.isfinite(a)]
+    """[min, max] of the finite values (None when there are none); no copy when all are finite."""
+    finite = np.isfinite(a)
+    f = a if finite.all() else a[finite]
     return [float(f.min()), float(f.max())] if f.size else None
 
 

@@ -9,21 +9,25 @@ from pathlib import Path
 import numpy as np
 
 from stereo_unc.errors import InvalidInputError
-from stereo_unc.io.atomic import atomic_path
+from stereo_unc.io.atomic import atomic_write_bytes
 from stereo_unc.io.images import read_file_bytes
 
-__all__ = ["read_npy", "write_npy"]
+__all__ = ["encode_npy", "read_npy", "write_npy"]
+
+
+def encode_npy(arr: np.ndarray) -> bytes:
+    """``arr`` as the bytes of a ``.npy`` file (no pickle: object arrays are refused with ValueError)."""
+    a = np.asarray(arr)
+    if a.dtype.hasobject:
+        raise ValueError("write_npy refuses object arrays (they would need pickle)")
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    return buf.getvalue()
 
 
 def write_npy(path: str | os.PathLike[str], arr: np.ndarray, overwrite: bool = False) -> Path:
     """Write ``arr`` as ``.npy`` (no pickle: object arrays are refused with ValueError), atomically."""
-    a = np.asarray(arr)
-    if a.dtype.hasobject:
-        raise ValueError("write_npy refuses object arrays (they would need pickle)")
-    dest = Path(path)
-    with atomic_path(dest, overwrite) as tmp, open(tmp, "wb") as fh:
-        np.save(fh, a, allow_pickle=False)
-    return dest
+    return atomic_write_bytes(path, encode_npy(arr), overwrite)
 
 
 def read_npy(path: str | os.PathLike[str]) -> np.ndarray:

@@ -16,6 +16,7 @@ KITTI devkit facts used here (``io_disp.h``):
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 
@@ -59,19 +60,59 @@ _STRIP_BG = (28, 28, 28)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
+_KITTI_MAP64 = np.ascontiguousarray(_KITTI_MAP[:, :3].T, dtype=np.float64)  # [3, 8]: channel-major control colours
+_KITTI_CUMSUM64 = _KITTI_CUMSUM.astype(np.float64)
+_KITTI_WEIGHTS64 = _KITTI_WEIGHTS.astype(np.float64)
+
+
+#: Pixels per chunk of the element-wise colour maps (their float64 temporaries stay a few MB).
+COLOUR_CHUNK_PX = 1 << 18
+
+
+def _by_rows(fn: Callable[[np.ndarray], np.ndarray], a: np.ndarray, channels: int) -> np.ndarray:
+    """``fn`` (element-wise, [..] -> uint8 [.., channels]) over row blocks of a 2-D ``a``: the same values as
+    ``fn(a)``, with temporaries of :data:`COLOUR_CHUNK_PX` pixels instead of full-size ones."""
+    if a.ndim != 2 or a.size <= COLOUR_CHUNK_PX:
+        return fn(a)
+    out = np.empty((*a.shape, channels), dtype=np.uint8)
+    step = max(1, COLOUR_CHUNK_PX // max(1, a.shape[1]))
+    for r in range(0, a.shape[0], step):
+        out[r : r + step] = fn(a[r : r + step])
+    return out
+
+
 def _kitti_lut(val: np.ndarray) -> np.ndarray:
-    """Devkit false colour for normalised values in [0, 1] (float32); returns uint8 [..., 3]."""
+    """Devkit false colour for normalised values in [0, 1] (float32); returns uint8 [..., 3].
+
+    One channel at a time in float64 with the devkit's expression ``(w c_i + (1 - w) c_{i+1}) 255`` and in row
+    blocks (:func:`_by_rows`), so the result is the same to the bit as doing it all at once, with small
+    temporaries."""
+    return _by_rows(_kitti_lut_block, np.asarray(val), 3)
+
+
+def _kitti_lut_block(val: np.ndarray) -> np.ndarray:
     v = np.clip(np.asarray(val, dtype=np.float32), np.float32(0), np.float32(1))
     # bin i: first i in 0..6 with v < cumsum[i+1]; v == 1 falls past the last bin (devkit reads out of
     # bounds there): it is the limit of bin 6, white.
     i = np.searchsorted(_KITTI_CUMSUM[1:], v, side="right")
     top = i >= 7
-    i = np.minimum(i, 6)
-    w = 1.0 - (v - _KITTI_CUMSUM[i]).astype(np.float64) * _KITTI_WEIGHTS[i].astype(np.float64)
-    c0 = _KITTI_MAP[i, :3].astype(np.float64)
-    c1 = _KITTI_MAP[i + 1, :3].astype(np.float64)
-    rgb = (w[..., None] * c0 + (1.0 - w[..., None]) * c1) * 255.0
-    out = np.trunc(np.clip(rgb, 0.0, 255.0)).astype(np.uint8)
+    np.minimum(i, 6, out=i)
+    # v - cumsum[i] in float32, then float64, as the devkit formula was evaluated here before
+    w = (v - _KITTI_CUMSUM[i]).astype(np.float64)
+    w *= _KITTI_WEIGHTS64[i]
+    np.subtract(1.0, w, out=w)
+    w1 = 1.0 - w
+    out = np.empty((*v.shape, 3), dtype=np.uint8)
+    rgb = np.empty(v.shape, dtype=np.float64)
+    tmp = np.empty(v.shape, dtype=np.float64)
+    for ch in range(3):
+        np.multiply(w, _KITTI_MAP64[ch][i], out=rgb)
+        np.multiply(w1, _KITTI_MAP64[ch][i + 1], out=tmp)
+        rgb += tmp
+        rgb *= 255.0
+        np.clip(rgb, 0.0, 255.0, out=rgb)
+        np.trunc(rgb, out=rgb)
+        out[..., ch] = rgb
     out[top] = 255
     return out
 
@@ -164,7 +205,9 @@ def kitti_error_colour(est: np.ndarray, gt: np.ndarray, gt_noc: np.ndarray | Non
 # ----------------------------------------------------------------------------------------- uncertainty
 
 
+@functools.cache
 def _cmap_lut(name: str) -> np.ndarray:
+    """The 256 RGB colours of an OpenCV colour map (computed once per name; read-only)."""
     codes = {
         "inferno": cv2.COLORMAP_INFERNO,
         "magma": cv2.COLORMAP_MAGMA,
@@ -175,14 +218,18 @@ def _cmap_lut(name: str) -> np.ndarray:
     if name not in codes:
         raise ValueError(f"unknown colour map {name!r}; choose from {', '.join(codes)}")
     bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(1, 256), codes[name])[0]
-    return np.ascontiguousarray(bgr[:, ::-1])
+    lut = np.ascontiguousarray(bgr[:, ::-1])
+    lut.setflags(write=False)
+    return lut
 
 
 def uncertainty_range(u: np.ndarray, lo: float = 1.0, hi: float = 99.0) -> tuple[float, float]:
     """Robust display range: the ``lo``-th and ``hi``-th percentiles of the finite positive values
     (widened to a factor 1.5 either side when they coincide; ``(0.1, 10)`` when there are none)."""
-    a = np.asarray(u, dtype=np.float64)
-    good = a[np.isfinite(a) & (a > 0)]
+    a = np.asarray(u)
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
+    good = a[np.isfinite(a) & (a > 0)].astype(np.float64)  # select first: no full-size float64 copy
     if good.size == 0:
         return 0.1, 10.0
     vmin, vmax = (float(x) for x in np.percentile(good, [lo, hi]))
@@ -207,7 +254,9 @@ def uncertainty_colour(
     colour and ``+inf`` the highest; NaN pixels get ``invalid_colour``. With ``legend`` a colour bar
     with tick values and ``label`` is drawn in a strip appended below the image.
     """
-    a = np.asarray(u, dtype=np.float64)
+    a = np.asarray(u)
+    if not np.issubdtype(a.dtype, np.floating):
+        a = a.astype(np.float64)
     if a.ndim == 3 and a.shape[2] == 1:
         a = a[:, :, 0]
     if a.ndim != 2:
@@ -220,12 +269,23 @@ def uncertainty_colour(
         raise ValueError(f"need 0 < vmin < vmax for a log scale, got vmin={vmin}, vmax={vmax}")
     lut = _cmap_lut(cmap)
     lo, hi = math.log(vmin), math.log(vmax)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (np.log(np.maximum(a, 0.0)) - lo) / (hi - lo)
-    nan = np.isnan(a)
-    t = np.clip(np.where(nan, 0.0, t), 0.0, 1.0)
-    out = lut[np.rint(t * 255).astype(np.intp)]
-    out[nan] = invalid_colour
+
+    def block(b: np.ndarray) -> np.ndarray:
+        t = np.maximum(b.astype(np.float64), 0.0)  # float64, in place from here (the same values)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.log(t, out=t)
+            t -= lo
+            t /= hi - lo
+        nan = np.isnan(b)
+        t[nan] = 0.0
+        np.clip(t, 0.0, 1.0, out=t)
+        t *= 255
+        np.rint(t, out=t)
+        o = lut[t.astype(np.intp)]
+        o[nan] = invalid_colour
+        return o
+
+    out = _by_rows(block, a, 3)
     if legend:
         ticks = [((math.log(v) - lo) / (hi - lo), _fmt(v)) for v in _log_ticks(vmin, vmax)]
         def bar(s: np.ndarray) -> np.ndarray:

@@ -29,6 +29,7 @@ __all__ = [
     "read_file_bytes",
     "encode_png",
     "image_format",
+    "image_size",
     "SUPPORTED_IMAGE_FORMATS",
 ]
 
@@ -73,6 +74,40 @@ def image_format(data: bytes) -> str | None:
     if data.startswith((b"Pf", b"PF")):
         return "PFM"
     return None
+
+
+def image_size(path: str | os.PathLike[str]) -> tuple[int, int]:
+    """(width, height) from the file header only: a PNG's IHDR directly, other formats through Pillow (header
+    only too), else a full decode. A huge image is never decoded here (the memory check reads this first).
+
+    Raises what :func:`read_image` raises when the header cannot be read."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(24)
+    except OSError:
+        head = b""
+    if head.startswith(_PNG_SIG) and len(head) == 24 and head[12:16] == b"IHDR":
+        w, h = struct.unpack(">II", head[16:24])
+        if w > 0 and h > 0:
+            return int(w), int(h)
+    try:
+        import warnings
+
+        from PIL import Image
+
+        old_limit = Image.MAX_IMAGE_PIXELS
+        Image.MAX_IMAGE_PIXELS = None  # only the header is read: a huge image must reach the memory check
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                with Image.open(p) as im:
+                    return im.size
+        finally:
+            Image.MAX_IMAGE_PIXELS = old_limit
+    except Exception:  # noqa: BLE001 - unreadable headers are reported by the real reader
+        a = read_image(p)
+        return a.shape[1], a.shape[0]
 
 
 def _check_png(data: bytes, p: Path) -> None:
@@ -213,8 +248,18 @@ def read_pair(left: str | os.PathLike[str], right: str | os.PathLike[str]) -> tu
     return lft, rgt
 
 
-def encode_png(arr: np.ndarray, compression: int = 3) -> bytes:
-    """Encode a uint8/uint16 grey ``[H,W]`` / ``[H,W,1]``, RGB or RGBA array (RGB order) as PNG bytes."""
+#: ``png_filter`` names of :func:`encode_png` (PNG row filters; None: libpng's adaptive choice per row)
+PNG_FILTERS = {"none": cv2.IMWRITE_PNG_FILTER_NONE, "sub": cv2.IMWRITE_PNG_FILTER_SUB,
+               "up": cv2.IMWRITE_PNG_FILTER_UP, "avg": cv2.IMWRITE_PNG_FILTER_AVG,
+               "paeth": cv2.IMWRITE_PNG_FILTER_PAETH}
+
+
+def encode_png(arr: np.ndarray, compression: int = 3, png_filter: str | None = None) -> bytes:
+    """Encode a uint8/uint16 grey ``[H,W]`` / ``[H,W,1]``, RGB or RGBA array (RGB order) as PNG bytes.
+
+    ``compression``: zlib level 0-9. ``png_filter``: one row filter for every row (a key of
+    :data:`PNG_FILTERS`) instead of libpng's adaptive choice, which tries all five on every row: ``"none"``
+    encodes the colourised outputs about twice as fast for 3-6 % larger files."""
     a = np.asarray(arr)
     if a.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"PNG data must be uint8 or uint16, got {a.dtype}")
@@ -228,17 +273,24 @@ def encode_png(arr: np.ndarray, compression: int = 3) -> bytes:
         raise ValueError(f"PNG data must be [H,W], [H,W,1], [H,W,3] or [H,W,4], got shape {a.shape}")
     if a.shape[0] == 0 or a.shape[1] == 0:
         raise ValueError(f"cannot write an empty image of shape {a.shape}")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    params = [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]
+    if png_filter is not None:
+        if png_filter not in PNG_FILTERS:
+            raise ValueError(f"png_filter must be one of {', '.join(PNG_FILTERS)}, got {png_filter!r}")
+        params += [cv2.IMWRITE_PNG_FILTER, PNG_FILTERS[png_filter]]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a), params)
     if not ok:  # pragma: no cover - OpenCV refuses only on bad input, caught above
         raise ValueError(f"OpenCV could not encode an array of shape {a.shape} as PNG")
     return buf.tobytes()
 
 
 def write_png(
-    path: str | os.PathLike[str], arr: np.ndarray, overwrite: bool = False, compression: int = 3
+    path: str | os.PathLike[str], arr: np.ndarray, overwrite: bool = False, compression: int = 3,
+    png_filter: str | None = None,
 ) -> Path:
-    """Write a uint8 or uint16 grey / RGB / RGBA array (RGB order in memory) as PNG, atomically.
+    """Write a uint8 or uint16 grey / RGB / RGBA array (RGB order in memory) as PNG, atomically
+    (``compression``, ``png_filter``: see :func:`encode_png`).
 
     Raises :class:`~stereo_unc.errors.OutputExistsError` when ``path`` exists and not ``overwrite``.
     """
-    return atomic_write_bytes(path, encode_png(arr, compression), overwrite)
+    return atomic_write_bytes(path, encode_png(arr, compression, png_filter), overwrite)

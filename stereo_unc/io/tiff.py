@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 from pathlib import Path
@@ -14,7 +15,7 @@ from stereo_unc.errors import InvalidInputError
 from stereo_unc.io.atomic import atomic_path
 from stereo_unc.io.images import read_file_bytes
 
-__all__ = ["read_tiff", "write_tiff"]
+__all__ = ["encode_tiff", "read_tiff", "write_tiff"]
 
 
 def _json_default(obj: Any) -> Any:
@@ -25,6 +26,28 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
     raise TypeError(f"TIFF metadata value of type {type(obj).__name__} is not JSON serialisable")
+
+
+def _checked(arr: np.ndarray) -> np.ndarray:
+    a = np.asarray(arr)
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"TIFF map must be real numbers, got {a.dtype}")
+    if a.ndim not in (2, 3) or a.shape[0] == 0 or a.shape[1] == 0:
+        raise ValueError(f"TIFF map must be a non-empty [H,W] or [H,W,C] array, got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _imwrite(target: Any, a: np.ndarray, meta: dict[str, Any] | None, compression: str | None) -> None:
+    description = json.dumps(dict(meta or {}), default=_json_default, sort_keys=True)
+    tifffile.imwrite(target, a, description=description, metadata=None, compression=compression,
+                     photometric="minisblack")
+
+
+def encode_tiff(arr: np.ndarray, meta: dict[str, Any] | None = None, compression: str | None = "zlib") -> bytes:
+    """The bytes :func:`write_tiff` writes, in memory (the per-pair writers encode on several threads)."""
+    buf = io.BytesIO()
+    _imwrite(buf, _checked(arr), meta, compression)
+    return buf.getvalue()
 
 
 def write_tiff(
@@ -38,25 +61,13 @@ def write_tiff(
 
     ``meta`` (units, what the map is, model, command, ...) is stored as ``json.dumps(meta)`` in the
     ImageDescription tag; numpy scalars / arrays and paths are converted. NaN and inf are stored as
-    is (in the map and, as JSON extensions NaN / Infinity, in the metadata).
+    is (in the map and, as JSON extensions NaN / Infinity, in the metadata). ``compression``: tifffile's
+    name (``"zlib"``: deflate; None: none).
     """
-    a = np.asarray(arr)
-    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"TIFF map must be real numbers, got {a.dtype}")
-    if a.ndim not in (2, 3) or a.shape[0] == 0 or a.shape[1] == 0:
-        raise ValueError(f"TIFF map must be a non-empty [H,W] or [H,W,C] array, got shape {a.shape}")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    description = json.dumps(dict(meta or {}), default=_json_default, sort_keys=True)
+    a = _checked(arr)
     dest = Path(path)
     with atomic_path(dest, overwrite) as tmp:
-        tifffile.imwrite(
-            tmp,
-            a,
-            description=description,
-            metadata=None,
-            compression=compression,
-            photometric="minisblack",
-        )
+        _imwrite(tmp, a, meta, compression)
     return dest
 
 

@@ -1,14 +1,23 @@
 """Per-pair outputs: every file named after the left image's stem, all-or-nothing, sidecar last.
 
-``plan_outputs`` decides the file names; ``write_pair_outputs`` renders everything in memory, refuses
-before writing anything if a file exists (unless ``overwrite``), writes each file atomically, and writes
-the JSON sidecar last: a pair whose sidecar exists and lists only present files is complete
-(``outputs_complete``, used by ``--skip-existing``).
+``plan_outputs`` decides the file names; ``write_pair_outputs`` refuses before writing anything if a file
+exists (unless ``overwrite``), renders and encodes every file in memory (on a few threads: the PNG, deflate and
+numpy work releases the GIL), then writes each file atomically, and writes the JSON sidecar last: a pair whose
+sidecar exists and lists only present files is complete (``outputs_complete``, used by ``--skip-existing``).
+
+Encoding choices, for speed at full resolution (2964x1988: 5.9 s of CPU before, measured on the default's maps):
+pictures are PNGs at zlib level 3 with no row filter (``PNG_FILTER``: libpng's adaptive filter tries all five per
+row; without it they encode twice as fast and are 3-6 % larger), and the float maps are uncompressed TIFFs
+(``TIFF_COMPRESSION``: deflate took 0.7 s per full-resolution map and saved 9 %, float noise does not compress).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from stereo_unc.errors import OutputError, OutputExistsError
-from stereo_unc.io.arrays import write_npy
-from stereo_unc.io.atomic import atomic_path, atomic_write_text
+from stereo_unc.io.arrays import encode_npy
+from stereo_unc.io.atomic import atomic_write_bytes, atomic_write_text
 from stereo_unc.io.colour import (
     component_colour,
     kitti_disparity_colour,
@@ -25,13 +34,20 @@ from stereo_unc.io.colour import (
     uncertainty_colour,
     uncertainty_range,
 )
-from stereo_unc.io.images import write_png
-from stereo_unc.io.kitti_png import write_kitti_disp
-from stereo_unc.io.pfm import write_pfm
-from stereo_unc.io.tiff import write_tiff
+from stereo_unc.io.images import encode_png
+from stereo_unc.io.kitti_png import encode_kitti_disp
+from stereo_unc.io.pfm import encode_pfm
+from stereo_unc.io.tiff import encode_tiff
 
 FORMATS = ("kitti-png", "tiff", "npy")
 UNITS_VAR = "px^2 (variance of the disparity, pixels squared)"
+#: zlib level and row filter of the colourised PNGs and the panel (see the module docstring)
+PNG_COMPRESSION = 3
+PNG_FILTER = "none"
+#: compression of the float TIFF maps (tifffile's name; None = none, see the module docstring)
+TIFF_COMPRESSION: str | None = None
+#: most threads that render and encode one pair's files
+MAX_WRITE_THREADS = 4
 
 
 @dataclass
@@ -110,38 +126,137 @@ def _tiff_meta(what: str, units: str, base: dict[str, Any]) -> dict[str, Any]:
     return {"map": what, "units": units, **base}
 
 
-def render_pictures(o: PairOutputs) -> dict[str, np.ndarray]:
-    """The colourised PNGs (uint8 RGB) and the panel."""
-    pics: dict[str, np.ndarray] = {}
+def _disparity_picture(o: PairOutputs) -> np.ndarray:
     disp = np.where(np.isfinite(o.disparity), o.disparity, 0)
-    md = o.max_disp if o.max_disp else None
-    pics["disparity_color"] = kitti_disparity_colour(disp, md, legend=True)
+    return kitti_disparity_colour(disp, o.max_disp if o.max_disp else None, legend=True)
+
+
+def _uncertainty_picture(arr: np.ndarray, label: str) -> np.ndarray:
+    lo, hi = uncertainty_range(arr)
+    return uncertainty_colour(arr, lo, hi, legend=True, label=label)
+
+
+_UNC_LABELS = {"aleatoric": "aleatoric variance (px^2, log)", "epistemic": "epistemic variance (px^2, log)"}
+
+
+def _panel(o: PairOutputs, pics: dict[str, np.ndarray]) -> np.ndarray:
+    """The overview panel from the already rendered pictures."""
     tiles = [o.left, pics["disparity_color"]]
     titles = ["left image", "disparity (px)"]
-    total = None
     if o.aleatoric is not None and o.epistemic is not None:
-        total = o.aleatoric + o.epistemic
-    for key, arr, label in (("aleatoric", o.aleatoric, "aleatoric variance (px^2, log)"),
-                            ("epistemic", o.epistemic, "epistemic variance (px^2, log)")):
-        if arr is not None:
-            lo, hi = uncertainty_range(arr)
-            pics[f"{key}_color"] = uncertainty_colour(arr, lo, hi, legend=True, label=label)
-    if total is not None:
         tiles.append(pics["epistemic_color"])
         titles.append("epistemic uncertainty (log scale)")
     if o.components is not None:
-        pics["components_color"] = component_colour(o.components)
         tiles.append(pics["components_color"])
         titles.append("mixture component (argmax p_k)")
     elif o.occlusion is not None:
         tiles.append((np.clip(o.occlusion, 0, 1) * 255).astype(np.uint8))
         titles.append("occlusion probability")
-    pics["panel"] = make_panel(tiles, titles, columns=2)
+    return make_panel(tiles, titles, columns=2)
+
+
+def _picture_jobs(o: PairOutputs) -> dict[str, Callable[[], np.ndarray]]:
+    """The colourised pictures (all but the panel) by role, as functions that render one each."""
+    jobs: dict[str, Callable[[], np.ndarray]] = {"disparity_color": lambda: _disparity_picture(o)}
+    for key in ("aleatoric", "epistemic"):
+        arr = getattr(o, key)
+        if arr is not None:
+            jobs[f"{key}_color"] = lambda arr=arr, key=key: _uncertainty_picture(arr, _UNC_LABELS[key])
+    if o.components is not None:
+        comp = o.components
+        jobs["components_color"] = lambda: component_colour(comp)
+    return jobs
+
+
+def render_pictures(o: PairOutputs) -> dict[str, np.ndarray]:
+    """The colourised PNGs (uint8 RGB) and the panel."""
+    pics = {role: job() for role, job in _picture_jobs(o).items()}
+    pics["panel"] = _panel(o, pics)
     return pics
 
 
-def write_pair_outputs(o: PairOutputs, out_dir: Path, overwrite: bool = False) -> dict[str, Path]:
-    """Write all outputs of one pair (see module docstring); returns the files by role."""
+def _f32(a: np.ndarray) -> np.ndarray:
+    return np.asarray(a, dtype=np.float32)  # no copy when it already is float32
+
+
+def _map_jobs(o: PairOutputs, files: dict[str, Path]) -> dict[str, Callable[[], bytes]]:
+    """Every file but the pictures and the sidecar, by role, as functions that encode one each."""
+    base = {k: o.sidecar.get(k) for k in ("weights", "command") if k in o.sidecar}
+    comp = TIFF_COMPRESSION
+
+    def tiff(arr: np.ndarray, what: str, units: str) -> Callable[[], bytes]:
+        return lambda: encode_tiff(_f32(arr), _tiff_meta(what, units, base), compression=comp)
+
+    jobs: dict[str, Callable[[], bytes]] = {"disparity_pfm": lambda: encode_pfm(o.disparity)}
+    if "disparity_kitti_png" in files:
+        jobs["disparity_kitti_png"] = lambda: encode_png(encode_kitti_disp(o.disparity))
+    if "disparity_tiff" in files:
+        jobs["disparity_tiff"] = tiff(o.disparity, "disparity, left view", "px (+inf = no value)")
+    if "disparity_npy" in files:
+        jobs["disparity_npy"] = lambda: encode_npy(_f32(o.disparity))
+    if o.aleatoric is not None:
+        jobs["aleatoric_tiff"] = tiff(o.aleatoric, "aleatoric uncertainty: sum_k p_k beta_k / (alpha_k - 1), per "
+                                      "pixel", UNITS_VAR)
+    if o.epistemic is not None:
+        jobs["epistemic_tiff"] = tiff(o.epistemic, "epistemic uncertainty: sum_k p_k beta_k / (nu_k (alpha_k - 1)), "
+                                      "per pixel", UNITS_VAR)
+    if o.components is not None:
+        comp_map = o.components
+        jobs["components_png"] = lambda: encode_png(np.clip(comp_map, 0, 255).astype(np.uint8))
+    if o.occlusion is not None:
+        jobs["occlusion_tiff"] = tiff(o.occlusion, "occlusion probability", "probability in [0, 1]")
+    if o.depth is not None:
+        jobs["depth_tiff"] = tiff(o.depth, "depth Z = baseline * f / (d + doffs)", "m (NaN = no value)")
+    if o.points is not None:
+        pts = o.points
+        jobs["points_ply"] = lambda: _ply_bytes(pts)
+    return jobs
+
+
+def _png(img: np.ndarray) -> bytes:
+    return encode_png(img, PNG_COMPRESSION, PNG_FILTER)
+
+
+def write_threads() -> int:
+    """Threads for :func:`encode_pair_outputs`: the CPUs this process may use, at most MAX_WRITE_THREADS."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_WRITE_THREADS, n))
+
+
+def encode_pair_outputs(o: PairOutputs, files: dict[str, Path], threads: int | None = None) -> dict[str, bytes]:
+    """Render and encode every file of ``plan_outputs`` (not the sidecar) in memory: the bytes by role.
+
+    Maps, pictures and their PNGs are independent jobs on ``threads`` threads (default :func:`write_threads`;
+    1 = in this thread); the panel waits for the pictures it shows. The bytes do not depend on ``threads``."""
+    threads = write_threads() if threads is None else max(1, int(threads))
+    maps, pics = _map_jobs(o, files), _picture_jobs(o)
+    if threads == 1:
+        out = {role: job() for role, job in maps.items()}
+        images = {role: job() for role, job in pics.items()}
+        images["panel"] = _panel(o, images)
+        out.update({role: _png(img) for role, img in images.items()})
+        return {role: out[role] for role in files}
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="stereo-unc-write") as pool:
+        rendered = {role: pool.submit(job) for role, job in pics.items()}  # first: the panel waits for these
+        encoded: dict[str, Future[bytes]] = {role: pool.submit(job) for role, job in maps.items()}
+        for role, fut in rendered.items():
+            encoded[role] = pool.submit(lambda fut=fut: _png(fut.result()))
+        images = {role: fut.result() for role, fut in rendered.items()}
+        encoded["panel"] = pool.submit(lambda: _png(_panel(o, images)))
+        return {role: encoded[role].result() for role in files}
+
+
+def write_pair_outputs(o: PairOutputs, out_dir: Path, overwrite: bool = False,
+                       threads: int | None = None) -> dict[str, Path]:
+    """Write all outputs of one pair (see module docstring); returns the files by role.
+
+    When the sidecar has a ``timings_s`` dict, its ``write`` entry is set to the seconds spent here before the
+    sidecar itself is written (rendering, encoding and the other files). ``threads``: see
+    :func:`encode_pair_outputs`."""
+    t0 = time.perf_counter()
     out_dir = Path(out_dir)
     if not out_dir.exists():
         try:
@@ -157,54 +272,22 @@ def write_pair_outputs(o: PairOutputs, out_dir: Path, overwrite: bool = False) -
         if clash:
             raise OutputExistsError(f"output {clash[0]} exists (use --overwrite to replace, "
                                     "--skip-existing to skip complete pairs)")
-    pics = render_pictures(o)
+    blobs = encode_pair_outputs(o, files, threads)
     existed = {p for p in [*files.values(), sc_path] if p.exists()}
     try:
-        _write_all(o, files, pics, sc_path, overwrite)
+        for role, path in files.items():
+            atomic_write_bytes(path, blobs[role], overwrite=overwrite)
+        rec = dict(o.sidecar)
+        if isinstance(rec.get("timings_s"), dict):
+            rec["timings_s"] = {**rec["timings_s"], "write": round(time.perf_counter() - t0, 4)}
+        rec["files"] = {k: p.name for k, p in files.items()}
+        atomic_write_text(sc_path, json.dumps(rec, indent=2, default=json_default) + "\n", overwrite=overwrite)
     except BaseException:
         for p in [*files.values(), sc_path]:  # all or nothing: remove what this call created
             if p not in existed:
                 p.unlink(missing_ok=True)
         raise
     return files
-
-
-def _write_all(o: PairOutputs, files: dict[str, Path], pics: dict[str, np.ndarray], sc_path: Path,
-               overwrite: bool) -> None:
-    base = {k: o.sidecar.get(k) for k in ("weights", "command") if k in o.sidecar}
-    write_pfm(files["disparity_pfm"], o.disparity, overwrite=overwrite)
-    if "disparity_kitti_png" in files:
-        write_kitti_disp(files["disparity_kitti_png"], o.disparity, overwrite=overwrite)
-    if "disparity_tiff" in files:
-        write_tiff(files["disparity_tiff"], o.disparity.astype(np.float32),
-                   _tiff_meta("disparity, left view", "px (+inf = no value)", base), overwrite=overwrite)
-    if "disparity_npy" in files:
-        write_npy(files["disparity_npy"], o.disparity.astype(np.float32), overwrite=overwrite)
-    if o.aleatoric is not None:
-        write_tiff(files["aleatoric_tiff"], o.aleatoric.astype(np.float32), _tiff_meta(
-            "aleatoric uncertainty: sum_k p_k beta_k / (alpha_k - 1), per pixel", UNITS_VAR, base),
-            overwrite=overwrite)
-    if o.epistemic is not None:
-        write_tiff(files["epistemic_tiff"], o.epistemic.astype(np.float32), _tiff_meta(
-            "epistemic uncertainty: sum_k p_k beta_k / (nu_k (alpha_k - 1)), per pixel", UNITS_VAR, base),
-            overwrite=overwrite)
-    if o.components is not None:
-        write_png(files["components_png"], np.clip(o.components, 0, 255).astype(np.uint8), overwrite=overwrite)
-    if o.occlusion is not None:
-        write_tiff(files["occlusion_tiff"], o.occlusion.astype(np.float32),
-                   _tiff_meta("occlusion probability", "probability in [0, 1]", base), overwrite=overwrite)
-    if o.depth is not None:
-        write_tiff(files["depth_tiff"], o.depth.astype(np.float32),
-                   _tiff_meta("depth Z = baseline * f / (d + doffs)", "m (NaN = no value)", base),
-                   overwrite=overwrite)
-    if o.points is not None:
-        with atomic_path(files["points_ply"], overwrite=overwrite) as tmp:
-            tmp.write_bytes(_ply_bytes(o.points))
-    for role, img in pics.items():
-        write_png(files[role], img, overwrite=overwrite)
-    rec = dict(o.sidecar)
-    rec["files"] = {k: p.name for k, p in files.items()}
-    atomic_write_text(sc_path, json.dumps(rec, indent=2, default=json_default) + "\n", overwrite=overwrite)
 
 
 def json_default(v: Any) -> Any:

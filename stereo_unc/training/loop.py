@@ -79,11 +79,16 @@ class StopRequest:
 
     def stop(self, world: int, device: torch.device) -> bool:
         """Whether to stop now. Under DDP the signal number is all-reduced, so every rank stops at the same
-        step, and reports the same signal, if any rank was signalled."""
+        step, and reports the same signal, if any rank was signalled. The decision is the all-reduced value
+        only: a signal that lands after the all-reduce (the handler runs between any two bytecodes) is seen by
+        every rank at the next step, instead of stopping this rank alone while the others go on (a hang)."""
         if world > 1:
             flag = torch.tensor([float(self.signum)], device=device)
             dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-            self.signum = self.signum or int(flag.item())
+            agreed = int(flag.item())
+            if agreed:
+                self.signum = agreed
+            return bool(agreed)
         return bool(self.signum)
 
 
@@ -150,9 +155,9 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
     ``run.max_minutes``. Returns a summary dict (final step, last validation, paths)."""
     rank, world, local = _dist_info()
     run = cfg["run"]
-    if world > 1 and not dist.is_initialized():
-        backend = "nccl" if run["device"] == "cuda" else "gloo"
-        dist.init_process_group(backend)
+    own_group = world > 1 and not dist.is_initialized()
+    if own_group:
+        _init_process_group("nccl" if run["device"] == "cuda" else "gloo")
     device = torch.device(f"cuda:{local}" if run["device"] == "cuda" else "cpu")
     torch.set_num_threads(max(1, int(run["threads"])))
     torch.manual_seed(int(run["seed"]))
@@ -276,7 +281,34 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
         dist.all_gather_object(digests, _param_digest(model))
         summary["ranks_identical"] = len(set(digests)) == 1
         dist.barrier()
+    if own_group:
+        del net  # DDP and its reducer hold the group: drop them so destroying it frees it
+        _destroy_process_group()
     return summary
+
+
+def _init_process_group(backend: str) -> None:
+    """``init_process_group`` (rendezvous from torchrun's environment: MASTER_ADDR/MASTER_PORT or its agent's
+    store; no port is chosen here).
+
+    ``torch.distributed.nn.functional`` is imported first: DDP imports it (through ``torch._dynamo``), and imported
+    after the group exists it binds the group into its functions' default arguments (``group=group.WORLD``), so the
+    group and gloo's worker threads could never be freed. They then ran into interpreter shutdown, and a worker
+    dropping the last gradient all-reduce (whose thread-local state holds a Python object, the context that
+    ``backward`` stashes) took the GIL during finalisation: ``terminate called without an active exception``,
+    SIGABRT (exit -6) in whichever rank exited first."""
+    import torch.distributed.nn.functional  # noqa: F401
+
+    dist.init_process_group(backend)
+
+
+def _destroy_process_group() -> None:
+    """Free the group while the interpreter is alive: gloo's destructor joins its worker threads, so none is left
+    to touch Python objects at exit (see :func:`_init_process_group`)."""
+    import gc
+
+    gc.collect()  # DDP's reference cycles
+    dist.destroy_process_group()
 
 
 def _param_digest(model: torch.nn.Module) -> str:

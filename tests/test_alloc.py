@@ -1,0 +1,167 @@
+"""Allocation churn (issue 22): the CLI's glibc malloc settings, and the inference paths that reuse buffers.
+
+The settings are checked by what they do (a 64 MB block comes from the heap instead of its own mmap), not by
+timing; the buffer-reusing paths must give the same bits as the differentiable ones.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from stereo_unc.models import matching
+
+_PROBE = r"""
+import ctypes, json, sys
+from stereo_unc.cli import app
+if sys.argv[1] == "main":
+    try:
+        app.main(["--version"])
+    except SystemExit:
+        pass
+    tuned = dict(app.MALLOC_TUNING)
+else:
+    tuned = app.tune_malloc()
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+before = libc.mallinfo2().hblkhd
+p = libc.malloc(64 << 20)
+mmapped = libc.mallinfo2().hblkhd - before
+libc.free(p)
+print(json.dumps({"tuned": tuned, "mmapped": mmapped}))
+"""
+
+
+def _glibc_with_mallinfo2() -> bool:
+    try:
+        libc = ctypes.CDLL(None)
+        return bool(libc.gnu_get_libc_version and libc.mallinfo2)
+    except (OSError, AttributeError):
+        return False
+
+
+needs_glibc = pytest.mark.skipif(not _glibc_with_mallinfo2(), reason="glibc >= 2.33 (mallinfo2) only")
+
+
+def _probe(mode: str, **env: str) -> dict:
+    e = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k not in ("GLIBC_TUNABLES",
+                                                                                         "STEREO_UNC_MALLOC")}
+    e.update(env)
+    r = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True, env=e, timeout=120)
+    assert r.returncode == 0, r.stderr
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+@needs_glibc
+def test_cli_main_sets_the_thresholds_and_big_blocks_come_from_the_heap():
+    from stereo_unc.cli import app
+
+    got = _probe("main")
+    assert got["tuned"] == {"M_MMAP_THRESHOLD": app.MMAP_THRESHOLD, "M_TRIM_THRESHOLD": app.TRIM_THRESHOLD}
+    assert got["mmapped"] == 0  # the 64 MB block is heap memory: freeing it keeps it for the next tensor
+
+
+@needs_glibc
+def test_without_the_setting_glibc_maps_a_big_block_of_its_own():
+    got = _probe("tune", STEREO_UNC_MALLOC="default")
+    assert got["tuned"] == {}
+    assert got["mmapped"] >= 64 << 20
+
+
+@needs_glibc
+def test_a_threshold_the_user_set_is_left_alone():
+    got = _probe("tune", MALLOC_MMAP_THRESHOLD_=str(1 << 20))
+    assert "M_MMAP_THRESHOLD" not in got["tuned"] and "M_TRIM_THRESHOLD" in got["tuned"]
+    assert got["mmapped"] >= 64 << 20  # the user's 1 MB threshold is in force
+
+
+def test_census_bits_same_with_and_without_gradients():
+    grey = torch.rand(2, 1, 41, 67, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        fast = matching.census_bits(grey, 2)
+    slow = matching.census_bits(grey.clone().requires_grad_(True), 2)
+    assert torch.equal(fast, slow.detach())
+    slow.sum().backward()
+
+
+_PREFAULT = r"""
+import ctypes, json
+from stereo_unc.cli import app
+from stereo_unc.inference.tiling import resident_bytes
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+off = app.prefault_heap(64 << 20)  # before tune_malloc: nothing happens
+off()
+app.tune_malloc()
+before = resident_bytes()
+done = app.prefault_heap(256 << 20)
+done()
+done()  # idempotent
+after = resident_bytes()
+print(json.dumps({"grew": after - before, "free_in_heap": libc.mallinfo2().fordblks, "off_is_noop": off() is None}))
+"""
+
+
+@needs_glibc
+def test_prefaulted_heap_stays_resident_for_the_first_tensors():
+    r = subprocess.run([sys.executable, "-c", _PREFAULT], capture_output=True, text=True, timeout=120,
+                       env={k: v for k, v in os.environ.items() if k != "STEREO_UNC_MALLOC"})
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["grew"] >= 200 << 20  # written by the thread: resident now
+    assert got["free_in_heap"] >= 250 << 20  # freed into the heap, not given back: the next tensors reuse it
+
+
+def test_prefault_size_from_the_png_header(tmp_path):
+    from stereo_unc.cli.predict import PREFAULT_BYTES_PER_PX, prefault_bytes
+    from stereo_unc.io.images import write_png
+
+    p = tmp_path / "l.png"
+    write_png(p, np.zeros((40, 50, 3), np.uint8))
+    assert prefault_bytes(str(p), "default", "cpu") == PREFAULT_BYTES_PER_PX * 40 * 50
+    assert prefault_bytes(str(p), "sgbm", "cpu") == 0 and prefault_bytes(str(p), "default", "cuda") == 0
+    assert prefault_bytes(str(tmp_path), "default", "cpu") == 0  # a directory, a glob: not worth guessing
+    (tmp_path / "x.jpg").write_bytes(b"\xff\xd8\xff" + bytes(40))
+    assert prefault_bytes(str(tmp_path / "x.jpg"), "default", "cpu") == 0
+    import struct
+
+    big = tmp_path / "big.png"  # only the header is read: a 2964x1988 PNG signature + IHDR is enough
+    big.write_bytes(b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + struct.pack(">II", 2964, 1988))
+    assert prefault_bytes(str(big), "default", "cpu") == 0  # tiled: its bands reuse the heap anyway
+
+
+@needs_glibc
+def test_bands_give_free_heap_back_only_over_the_budget(monkeypatch):
+    from stereo_unc.inference import tiling
+
+    released = []
+    monkeypatch.setattr(tiling, "release_free_memory", lambda: released.append(1) or True)
+    rss = tiling.resident_bytes()
+    assert rss and rss > 0
+    assert not tiling.release_if_over()  # no budget in force
+    with tiling.memory_budget(int(rss / tiling.RELEASE_FRACTION * 4)):  # far above what this process holds
+        tiling.run_bands(lambda b: {"x": np.zeros((b.y1 - b.y0, 3), np.float32)}, 300, 64, overlap=16)
+    assert released == []
+    with tiling.memory_budget(int(rss / 4)):  # below it: after every band but the last, once per band boundary
+        tiling.run_bands(lambda b: {"x": np.zeros((b.y1 - b.y0, 3), np.float32)}, 300, 64, overlap=16)
+    assert len(released) == len(tiling.plan_bands(300, 64, 16)) - 1
+    assert tiling._BUDGET.get() is None  # the budget ends with its block
