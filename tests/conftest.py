@@ -59,18 +59,20 @@ def pair_files(tmp_path: Path, small_pair) -> tuple[Path, Path]:
     return lp, rp
 
 
+def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """Run the CLI in-process; returns (exit code, stdout, stderr)."""
+    from stereo_unc.cli.app import main
+
+    code = 0
+    try:
+        main(args)
+    except SystemExit as e:
+        code = int(e.code or 0)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
 @pytest.fixture
 def cli(capsys):
     """Run the CLI in-process: ``cli(args)`` -> (exit code, stdout, stderr)."""
-    from stereo_unc.cli.app import main
-
-    def run(args: list[str]) -> tuple[int, str, str]:
-        code = 0
-        try:
-            main(args)
-        except SystemExit as e:
-            code = int(e.code or 0)
-        out = capsys.readouterr()
-        return code, out.out, out.err
-
-    return run
+    return lambda args: run_cli(args, capsys)

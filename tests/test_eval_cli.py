@@ -13,8 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-
-from stereo_unc.cli.app import main
+from conftest import run_cli
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
 REAL = SHARED / "data" / "real"
@@ -22,17 +21,6 @@ KITTI = REAL / "kitti2015"
 MIDDLEBURY = REAL / "middlebury2014"
 
 torch.set_num_threads(1)
-
-
-def run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """Run the CLI in-process; returns (exit code, stdout, stderr)."""
-    code = 0
-    try:
-        main(args)
-    except SystemExit as e:
-        code = int(e.code or 0)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 # ----------------------------------------------------------------------------- independent reference pieces
