@@ -101,7 +101,10 @@ def test_census_bits_same_with_and_without_gradients():
 _PREFAULT = r"""
 import ctypes, json
 from stereo_unc.cli import app
-from stereo_unc.inference.tiling import resident_bytes
+
+def resident_bytes():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
 
 class MallInfo2(ctypes.Structure):
     _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
@@ -149,19 +152,76 @@ def test_prefault_size_from_the_png_header(tmp_path):
     assert prefault_bytes(str(big), "default", "cpu") == 0  # tiled: its bands reuse the heap anyway
 
 
-@needs_glibc
-def test_bands_give_free_heap_back_only_over_the_budget(monkeypatch):
-    from stereo_unc.inference import tiling
+_TILED = r"""
+import ctypes, json
+from stereo_unc.cli import app
 
-    released = []
-    monkeypatch.setattr(tiling, "release_free_memory", lambda: released.append(1) or True)
-    rss = tiling.resident_bytes()
-    assert rss and rss > 0
-    assert not tiling.release_if_over()  # no budget in force
-    with tiling.memory_budget(int(rss / tiling.RELEASE_FRACTION * 4)):  # far above what this process holds
-        tiling.run_bands(lambda b: {"x": np.zeros((b.y1 - b.y0, 3), np.float32)}, 300, 64, overlap=16)
-    assert released == []
-    with tiling.memory_budget(int(rss / 4)):  # below it: after every band but the last, once per band boundary
-        tiling.run_bands(lambda b: {"x": np.zeros((b.y1 - b.y0, 3), np.float32)}, 300, 64, overlap=16)
-    assert len(released) == len(tiling.plan_bands(300, 64, 16)) - 1
-    assert tiling._BUDGET.get() is None  # the budget ends with its block
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+
+def mapped(n):
+    before = libc.mallinfo2().hblkhd
+    p = libc.malloc(n)
+    grew = libc.mallinfo2().hblkhd - before
+    libc.free(p)
+    return grew >= n
+
+with app.mapped_large_blocks():
+    untuned = mapped(64 << 20)  # nothing tuned yet: glibc's own behaviour anyway
+app.tune_malloc()
+kept = mapped(64 << 20)
+with app.mapped_large_blocks():
+    inside = mapped(128 << 20)  # larger than anything free in the heap: mapped, as glibc does by default
+after = mapped(256 << 20)  # tuned again: from the heap
+print(json.dumps({"untuned": untuned, "kept": kept, "inside": inside, "after": after,
+                  "tuning": app.MALLOC_TUNING}))
+"""
+
+
+@needs_glibc
+def test_tiled_images_get_glibcs_own_large_blocks_back_and_then_the_tuning():
+    r = subprocess.run([sys.executable, "-c", _TILED], capture_output=True, text=True, timeout=120,
+                       env={k: v for k, v in os.environ.items() if k != "STEREO_UNC_MALLOC"})
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got["untuned"] and not got["kept"] and got["inside"] and not got["after"], got
+
+
+def test_tiled_prediction_runs_inside_mapped_large_blocks(monkeypatch):
+    from stereo_unc.cli import app
+    from stereo_unc.inference import run
+    from stereo_unc.inference.tiling import TilePlan
+
+    entered = []
+
+    class Spy:
+        def __enter__(self):
+            entered.append(1)
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(app, "mapped_large_blocks", Spy)
+    with run._allocator_for(None):
+        pass
+    assert entered == []
+    with run._allocator_for(TilePlan(64, 48)):
+        pass
+    assert entered == [1]
+
+
+@pytest.mark.parametrize("chunk", [1 << 10, 1 << 14, 1 << 30])
+def test_local_cost_inference_path_is_bit_identical(chunk):
+    g = torch.Generator().manual_seed(1)
+    bl, br = torch.rand(2, 24, 37, 71, generator=g), torch.rand(2, 24, 37, 71, generator=g)
+    d = torch.rand(2, 1, 37, 71, generator=g) * 30
+    offs = torch.arange(-4, 5, dtype=torch.float32)
+    graph = matching.local_cost(bl.requires_grad_(True), br, d, offs)  # the differentiable path
+    assert torch.equal(matching._local_cost_chunked(bl.detach(), br, d, offs, chunk), graph.detach())

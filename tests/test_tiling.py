@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from stereo_unc.inference.predictor import Predictor
-from stereo_unc.inference.tiling import _weights, band_order, plan_bands, rows_for_budget, run_bands
+from stereo_unc.inference.tiling import _weights, plan_bands, rows_for_budget, run_bands
 
 
 def test_bands_cover_every_row_once_by_core():
@@ -21,18 +21,8 @@ def test_blend_of_a_smooth_map_is_exact():
     assert np.allclose(out["x"], full, atol=1e-6)
 
 
-def test_tallest_band_first_then_top_to_bottom():
-    bands = plan_bands(300, 64, overlap=40)
-    order = band_order(bands)
-    assert sorted(order) == list(range(len(bands)))
-    heights = [b.y1 - b.y0 for b in bands]
-    assert heights[order[0]] == max(heights) and order[0] == heights.index(max(heights))
-    assert order[1:] == sorted(order[1:])
-    assert band_order(plan_bands(50, 64)) == [0]
-
-
 def _blend_top_to_bottom(fn, height, rows, overlap, discrete):
-    """The blend as it was before bands were reordered: the reference for bit-identical results."""
+    """The blend as it was before it ran in place: the reference for bit-identical results."""
     acc, wsum, best_w = {}, np.zeros(height), np.full(height, -1.0)
     for b in plan_bands(height, rows, overlap):
         maps, w, sl = fn(b), _weights(b, height, overlap), slice(b.y0, b.y1)
@@ -62,8 +52,7 @@ def test_blend_is_bit_identical_to_top_to_bottom(height, rows, overlap):
                 "components": r.integers(0, 3, (n, 9)).astype(np.int16)}
 
     got = run_bands(fn, height, rows, overlap, discrete=("components",))
-    bands = plan_bands(height, rows, overlap)
-    assert calls == [bands[i] for i in band_order(bands)]  # the tallest first
+    assert calls == plan_bands(height, rows, overlap)  # top to bottom, each band once
     ref = _blend_top_to_bottom(fn, height, rows, overlap, ("components",))
     assert set(got) == set(ref)
     for k in ref:

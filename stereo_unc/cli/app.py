@@ -10,9 +10,10 @@ anything else, :func:`tune_malloc` sets glibc's allocator up for large tensors.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import typer
 
@@ -56,9 +57,9 @@ def tune_malloc() -> dict[str, int]:
     for one 741x497 prediction, 62 million and more system than user time at 2964x1988). Both thresholds are
     set to :data:`MMAP_THRESHOLD` / :data:`TRIM_THRESHOLD` (1 GB) with ``mallopt``, so freed tensors are reused
     from the heap. The price is peak memory: holes between live blocks do not always fit the next tensor, so
-    the heap ends up larger than the most memory in use at once (measured +40 % for one 741x497 prediction);
-    tiled images are kept within their budget by giving free pages back between bands
-    (stereo_unc.inference.tiling.memory_budget). ``mallopt`` acts on the running process (the ``MALLOC_*_``
+    the heap ends up larger than the most memory in use at once (measured +40 % for one 741x497 prediction).
+    Tiled images, whose bands fill the memory budget, run with glibc's own behaviour
+    (:func:`mapped_large_blocks`). ``mallopt`` acts on the running process (the ``MALLOC_*_``
     environment variables are read only at process start). A threshold the user set
     (``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``) is left alone, and
     ``STEREO_UNC_MALLOC=default`` turns this off. The Python API does not call it (it would change the
@@ -71,12 +72,9 @@ def tune_malloc() -> dict[str, int]:
     try:
         import ctypes
 
-        libc = ctypes.CDLL(None)
-        mallopt = libc.mallopt
-        libc.gnu_get_libc_version  # noqa: B018 - glibc only: other C libraries' mallopt differ or lack these
+        ctypes.CDLL(None).gnu_get_libc_version  # noqa: B018 - glibc only: other C libraries' mallopt differ
     except (OSError, AttributeError):
         return {}
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     tunables = os.environ.get("GLIBC_TUNABLES", "")
     done: dict[str, int] = {}
     for name, param, value, env, tunable in (
@@ -84,7 +82,7 @@ def tune_malloc() -> dict[str, int]:
             ("M_TRIM_THRESHOLD", _M_TRIM_THRESHOLD, TRIM_THRESHOLD, "MALLOC_TRIM_THRESHOLD_", "trim_threshold")):
         if env in os.environ or f"glibc.malloc.{tunable}" in tunables:
             continue
-        if mallopt(param, value) == 1:
+        if _mallopt(param, value):
             done[name] = value
     MALLOC_TUNING.update(done)
     return done
@@ -103,6 +101,45 @@ def _root(
 ) -> None:
     """stereo-unc: disparity + aleatoric / epistemic uncertainty + mixture-component maps."""
     _DEBUG["on"] = debug
+
+
+#: While a tiled image runs (:func:`mapped_large_blocks`): glibc's own largest dynamic mmap threshold, and
+#: twice it as the trim threshold (glibc's own rule)
+TILED_MMAP_THRESHOLD = 32 << 20
+TILED_TRIM_THRESHOLD = 64 << 20
+
+
+def _mallopt(param: int, value: int) -> bool:
+    import ctypes
+
+    try:
+        fn = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    return fn(param, value) == 1
+
+
+@contextlib.contextmanager
+def mapped_large_blocks() -> Iterator[None]:
+    """Within this block, undo :func:`tune_malloc`: the heap kept so far is given back (``malloc_trim``), new
+    blocks above 32 MB are mapped and unmapped again and the heap top is trimmed above 64 MB (glibc's own
+    behaviour); the tuned values come back afterwards. A no-op when :func:`tune_malloc` set nothing. Used while
+    a tiled image runs (stereo_unc.inference.run._allocator_for)."""
+    tuned = dict(MALLOC_TUNING)
+    params = {"M_MMAP_THRESHOLD": (_M_MMAP_THRESHOLD, TILED_MMAP_THRESHOLD),
+              "M_TRIM_THRESHOLD": (_M_TRIM_THRESHOLD, TILED_TRIM_THRESHOLD)}
+    for name in tuned:
+        _mallopt(params[name][0], params[name][1])
+    if tuned:
+        import ctypes
+
+        ctypes.CDLL(None).malloc_trim(0)
+    try:
+        yield
+    finally:
+        for name, value in tuned.items():
+            _mallopt(params[name][0], value)
 
 
 def prefault_heap(nbytes: int) -> Callable[[], None]:

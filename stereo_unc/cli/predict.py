@@ -122,16 +122,17 @@ def predict(
         heap_ready()  # idempotent: also when the command fails before its first pair
 
 
-#: heap paged in ahead of the first prediction, per pixel of its left image (the default allocates ~1.7 KB per
-#: pixel of fresh heap in its first 741x497 prediction); not done above PREFAULT_MAX_BYTES
-PREFAULT_BYTES_PER_PX = 1200
-PREFAULT_MAX_BYTES = 768 << 20
+#: heap paged in ahead of the first prediction, per pixel of its left image (the default's first 741x497
+#: prediction takes 1.1 GB of fresh heap, ~3 KB per pixel), at most PREFAULT_MAX_BYTES; none for images that
+#: would want four times that (they are tiled, and their bands map their own memory)
+PREFAULT_BYTES_PER_PX = 2400
+PREFAULT_MAX_BYTES = 900 << 20
 
 
 def prefault_bytes(left: str | None, weights: str, device: str) -> int:
     """How much heap to page in ahead of the first prediction (stereo_unc.cli.app.prefault_heap): from the PNG
-    header of ``left`` when it is one PNG file (0 for anything else, SGBM and other devices, and images that
-    would need more than :data:`PREFAULT_MAX_BYTES`), at most an eighth of the memory available now."""
+    header of ``left`` when it is one PNG file (0 for anything else, SGBM and other devices, and large images),
+    at most :data:`PREFAULT_MAX_BYTES` and an eighth of the memory available now."""
     if not left or weights == "sgbm" or device != "cpu":
         return 0
     try:
@@ -145,8 +146,9 @@ def prefault_bytes(left: str | None, weights: str, device: str) -> int:
 
     w, h = struct.unpack(">II", head[16:24])
     want = PREFAULT_BYTES_PER_PX * w * h
-    if want > PREFAULT_MAX_BYTES:  # a large image: tiled, its bands' heap is reused anyway, one band is little gain
+    if want > 4 * PREFAULT_MAX_BYTES:
         return 0
+    want = min(want, PREFAULT_MAX_BYTES)
     try:
         with open("/proc/meminfo") as f:
             avail = next(int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:"))

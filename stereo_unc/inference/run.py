@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import os
@@ -211,7 +212,7 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
         if need(w, min(h, opts.tile + 2 * ov)) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}): a band of {opts.tile} rows needs about "
                                 f"{_gb(need(w, opts.tile + 2 * ov))}, more than the {_gb(limit)} allowed ({src})")
-        return TilePlan(opts.tile, ov, limit)
+        return TilePlan(opts.tile, ov)
     if predictor.model is None:  # SGBM: no tiling, refuse if it cannot fit
         if need(w, h) > limit:
             raise ResourceError(f"{left_path} ({w}x{h}) needs about {_gb(need(w, h))} of memory, more than the "
@@ -227,7 +228,7 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     if rows is None:
         raise ResourceError(f"{left_path} ({w}x{h}) does not fit in {_gb(limit)} ({src}) even in bands of 64 rows; "
                             "use --scale < 1 or raise --max-memory")
-    return None if rows >= h else TilePlan(rows, ov, limit)
+    return None if rows >= h else TilePlan(rows, ov)
 
 
 def _gb(n: int) -> str:
@@ -302,15 +303,11 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     """Predict one pair and write its outputs; returns the sidecar record. ``done``: (left, right, prediction,
     read seconds) already computed by a batch."""
     if done is None:
-        from stereo_unc.inference.tiling import memory_budget, release_if_over
-
         left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
-        with memory_budget(tile.budget if tile else None):
+        with _allocator_for(tile):
             pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
                                      tile_rows=tile.rows if tile else None,
                                      tile_overlap=tile.overlap if tile else None)
-        if tile is not None:  # the writer's threads cannot reuse the bands' free heap: give it back when large
-            release_if_over(tile.budget)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)
@@ -359,6 +356,22 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     rec["files"] = {k: str(v) for k, v in files.items()}
     rec["status"] = "ok"
     return rec
+
+
+def _allocator_for(tile: TilePlan | None) -> contextlib.AbstractContextManager[object]:
+    """glibc's own large-block behaviour while a tiled image runs (stereo_unc.cli.app.mapped_large_blocks).
+
+    The CLI keeps freed blocks in the heap (tune_malloc): no page faults, but the heap's holes do not fit later
+    tensors exactly. Untiled, that costs some memory within a budget the whole image fits in with room to spare;
+    tiled, the plan fills the budget with each band, and the kept heap went over it: 2964x1988 with the default
+    and 4 GB, 5.6 GB peak against 4.1 GB with glibc's behaviour (for 16 M instead of 79 M minor faults, even
+    giving the free pages back after every band). The budget is the point of tiling, so there the large tensors
+    are mapped and unmapped as glibc does by default."""
+    if tile is None:
+        return contextlib.nullcontext()
+    from stereo_unc.cli.app import mapped_large_blocks
+
+    return mapped_large_blocks()
 
 
 def _range(a: np.ndarray) -> list[float] | None:

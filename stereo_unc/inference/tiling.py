@@ -9,79 +9,20 @@ take the value of the band with the larger weight. Measured: see tests/test_tili
 
 from __future__ import annotations
 
-import contextlib
-import contextvars
-import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 DEFAULT_OVERLAP = 48
-#: Between bands, free heap memory is given back to the kernel once the process holds more than this fraction
-#: of the memory budget (:func:`memory_budget`): at 2964x1988 with 4 GB, after every band.
-RELEASE_FRACTION = 0.25
-
-_BUDGET: contextvars.ContextVar[int | None] = contextvars.ContextVar("stereo_unc_band_budget", default=None)
 
 
 @dataclass(frozen=True)
 class TilePlan:
-    """How to tile one image: bands of ``rows`` core rows with ``overlap`` rows of context on each side;
-    ``budget``: the memory (bytes) the plan was made for, see :func:`memory_budget`."""
+    """How to tile one image: bands of ``rows`` core rows with ``overlap`` rows of context on each side."""
 
     rows: int
     overlap: int
-    budget: int | None = None
-
-
-@contextlib.contextmanager
-def memory_budget(limit: int | None) -> Iterator[None]:
-    """Within this block, :func:`run_bands` keeps the process within ``limit`` bytes (None: no limit).
-
-    With glibc keeping freed blocks for reuse (stereo_unc.cli.app.tune_malloc), a band's tensors come out of
-    the heap the previous band freed, but the holes left between long-lived allocations do not fit the next
-    band's tensors exactly, so part of them goes on top: measured on 2964x1988 (bands of 432 rows, 4 GB
-    budget), the heap grew by a few hundred MB per band (5.8 GB after 14 bands; 2.5 GB with glibc's defaults,
-    which map and unmap every large tensor). So between bands, when the resident size is above
-    :data:`RELEASE_FRACTION` of ``limit``, :func:`release_free_memory` hands the free pages back to the kernel
-    (each band then faults its pages in once, instead of once per tensor); small tiled images keep their heap.
-    stereo_unc.inference.run does the same after the last band, before the writer's threads (which have their
-    own heaps) start."""
-    token = _BUDGET.set(limit)
-    try:
-        yield
-    finally:
-        _BUDGET.reset(token)
-
-
-def resident_bytes() -> int | None:
-    """This process's resident set size now (Linux /proc; None elsewhere)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
-
-
-def release_free_memory() -> bool:
-    """Give the heap's free pages back to the kernel (glibc ``malloc_trim(0)``); False where there is none."""
-    try:
-        import ctypes
-
-        return bool(ctypes.CDLL(None).malloc_trim(0))
-    except (OSError, AttributeError):
-        return False
-
-
-def release_if_over(limit: int | None = None) -> bool:
-    """:func:`release_free_memory` when this process holds more than :data:`RELEASE_FRACTION` of ``limit``
-    (default: the :func:`memory_budget` in force; None: nothing). True when it released."""
-    limit = _BUDGET.get() if limit is None else limit
-    if limit is None:
-        return False
-    rss = resident_bytes()
-    return rss is not None and rss > RELEASE_FRACTION * limit and release_free_memory()
 
 
 @dataclass(frozen=True)
@@ -119,27 +60,12 @@ def _weights(b: Band, height: int, overlap: int) -> np.ndarray:
 def run_bands(fn: Callable[[Band], dict[str, np.ndarray]], height: int, rows: int,
               overlap: int = DEFAULT_OVERLAP, discrete: tuple[str, ...] = ("components",)) -> dict[str, np.ndarray]:
     """Call ``fn(band)`` for each :class:`Band` (it returns maps of ``band.y1 - band.y0`` rows, any trailing
-    shape) and blend them into full-height maps.
-
-    The tallest band is computed first (:func:`band_order`) and its maps are kept until its turn: the blend is
-    done in top-to-bottom order as before, so the result does not depend on the order. Each later band then
-    fits into the memory the tallest one freed (with glibc keeping freed blocks, see
-    stereo_unc.cli.app.tune_malloc); top-to-bottom, the short first band left holes too small for the second and
-    the heap grew by a band's worth. Blending is in place: one band-sized float64 product per map and band."""
-    bands = plan_bands(height, rows, overlap)
-    order = band_order(bands)
+    shape) and blend them into full-height maps (in place: one band-sized float64 product per map and band)."""
     acc: dict[str, np.ndarray] = {}
     wsum = np.zeros(height)
     best_w = np.full(height, -1.0)
-    early: dict[int, dict[str, np.ndarray]] = {}
-    nxt = 0  # the next band to blend, top to bottom
-    for k, i in enumerate(order):
-        if k:
-            release_if_over()
-        early[i] = fn(bands[i])
-        while nxt in early:
-            _blend(early.pop(nxt), bands[nxt], height, overlap, discrete, acc, wsum, best_w)
-            nxt += 1
+    for b in plan_bands(height, rows, overlap):
+        _blend(fn(b), b, height, overlap, discrete, acc, wsum, best_w)
     out = {}
     for k, a in acc.items():
         if k in discrete:
@@ -148,15 +74,6 @@ def run_bands(fn: Callable[[Band], dict[str, np.ndarray]], height: int, rows: in
             a /= wsum.reshape(-1, *([1] * (a.ndim - 1)))
             out[k] = a.astype(np.float32)
     return out
-
-
-def band_order(bands: list[Band]) -> list[int]:
-    """Indices of ``bands`` in the order to compute them: the tallest first (the topmost of equals), then the
-    others top to bottom."""
-    if not bands:
-        return []
-    first = max(range(len(bands)), key=lambda i: (bands[i].y1 - bands[i].y0, -i))
-    return [first, *(i for i in range(len(bands)) if i != first)]
 
 
 def _blend(maps: dict[str, np.ndarray], b: Band, height: int, overlap: int, discrete: tuple[str, ...],
