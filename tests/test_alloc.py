@@ -18,8 +18,30 @@ import torch
 
 from stereo_unc.models import matching
 
-_PROBE = r"""
-import ctypes, json, sys
+#: shared by the subprocess scripts: mapped_bytes(n) = how much glibc mmapped for one malloc(n) (freed again)
+_MALLINFO = r"""
+import ctypes
+
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+libc = ctypes.CDLL(None)
+libc.mallinfo2.restype = MallInfo2
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+
+def mapped_bytes(n):
+    before = libc.mallinfo2().hblkhd
+    p = libc.malloc(n)
+    grew = libc.mallinfo2().hblkhd - before
+    libc.free(p)
+    return grew
+"""
+
+_PROBE = _MALLINFO + r"""
+import json, sys
 from stereo_unc.cli import app
 if sys.argv[1] == "main":
     try:
@@ -30,18 +52,7 @@ if sys.argv[1] == "main":
 else:
     tuned = app.tune_malloc()
 
-class MallInfo2(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-libc = ctypes.CDLL(None)
-libc.mallinfo2.restype = MallInfo2
-libc.malloc.restype = ctypes.c_void_p
-libc.free.argtypes = [ctypes.c_void_p]
-before = libc.mallinfo2().hblkhd
-p = libc.malloc(64 << 20)
-mmapped = libc.mallinfo2().hblkhd - before
-libc.free(p)
+mmapped = mapped_bytes(64 << 20)
 print(json.dumps({"tuned": tuned, "mmapped": mmapped}))
 """
 
@@ -152,26 +163,12 @@ def test_prefault_size_from_the_png_header(tmp_path):
     assert prefault_bytes(str(big), "default", "cpu") == 0  # tiled: its bands reuse the heap anyway
 
 
-_TILED = r"""
-import ctypes, json
+_TILED = _MALLINFO + r"""
+import json
 from stereo_unc.cli import app
 
-class MallInfo2(ctypes.Structure):
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-libc = ctypes.CDLL(None)
-libc.mallinfo2.restype = MallInfo2
-libc.malloc.restype = ctypes.c_void_p
-libc.malloc.argtypes = [ctypes.c_size_t]
-libc.free.argtypes = [ctypes.c_void_p]
-
 def mapped(n):
-    before = libc.mallinfo2().hblkhd
-    p = libc.malloc(n)
-    grew = libc.mallinfo2().hblkhd - before
-    libc.free(p)
-    return grew >= n
+    return mapped_bytes(n) >= n
 
 with app.mapped_large_blocks():
     untuned = mapped(64 << 20)  # nothing tuned yet: glibc's own behaviour anyway
