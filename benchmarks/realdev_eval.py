@@ -71,6 +71,8 @@ def main() -> None:
     ap.add_argument("--fixtures", action="store_true")
     ap.add_argument("--corrupt", default=None)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--no-exposure", action="store_true",
+                    help="models see dark pairs as they are (no stereo_unc.inference.exposure gain)")
     ap.add_argument("--per-kind", type=int, default=None, help="only the first N scenes of each kind")
     ap.add_argument("--no-predictive", action="store_true", help="skip NLL / coverage (the slow part)")
     ap.add_argument("--json", default=None)
@@ -90,7 +92,7 @@ def main() -> None:
         corrs = [None, *parse_corruptions(a.corrupt)]
     rows: list[dict[str, Any]] = []
     for w in a.weights:
-        pr = Predictor(w, threads=a.threads)
+        pr = Predictor(w, threads=a.threads, exposure=not a.no_exposure)
         for corr in corrs:
             for kind, name, load in items:
                 left, right, gt = load()

@@ -43,6 +43,8 @@ __all__ = [
     "Moments",
     "activate",
     "alpha_floor_raw",
+    "PixelMoments",
+    "pixel_moments",
     "component_nll",
     "from_parts",
     "interval",
@@ -343,9 +345,8 @@ def moments(params: MoGParams, valid: Tensor | None = None) -> Moments:
     aleatoric = (params.p * aleatoric_k).sum(-1)
     epistemic = (params.p * epistemic_k).sum(-1)
     K = params.K  # noqa: N806
-    if valid is None:
-        sel = torch.ones(params.p.shape[:-1], dtype=torch.bool, device=params.p.device)
-    else:
+    sel = None
+    if valid is not None:
         sel = valid.to(torch.bool)
         if sel.dim() == params.p.dim() and sel.shape[-1] == 1:
             sel = sel.squeeze(-1)
@@ -353,7 +354,10 @@ def moments(params: MoGParams, valid: Tensor | None = None) -> Moments:
             raise InvalidInputError(
                 f"moments: valid mask shape {tuple(sel.shape)} does not match {tuple(params.p.shape[:-1])}"
             )
-    p_v = params.p[sel].reshape(-1, K)
+    def pick(t: Tensor) -> Tensor:  # the valid positions as [n, K]; no copy when every position counts
+        return t.reshape(-1, K) if valid is None else t[sel].reshape(-1, K)
+
+    p_v = pick(params.p)
     n = p_v.shape[0]
     if n == 0:
         nan = torch.full((), float("nan"), dtype=params.p.dtype, device=params.p.device)
@@ -361,9 +365,9 @@ def moments(params: MoGParams, valid: Tensor | None = None) -> Moments:
         epi_img = ale_img = ent = nan
     else:
         pi = p_v.mean(0)
-        epi_img = (pi * epistemic_k[sel].reshape(-1, K).mean(0)).sum()
-        ale_img = (pi * aleatoric_k[sel].reshape(-1, K).mean(0)).sum()
-        logp_v = params.log_p[sel].reshape(-1, K)
+        epi_img = (pi * pick(epistemic_k).mean(0)).sum()
+        ale_img = (pi * pick(aleatoric_k).mean(0)).sum()
+        logp_v = pick(params.log_p)
         ent = -(p_v * logp_v).sum(-1).mean()
     return Moments(
         prediction=params.gamma.squeeze(-1),
@@ -382,6 +386,63 @@ def moments(params: MoGParams, valid: Tensor | None = None) -> Moments:
 
 # --------------------------------------------------------------------------------------------------------
 # Predictive CDF and central intervals of the mixture of Student-t (for calibration).
+
+
+@dataclass(frozen=True)
+class PixelMoments:
+    """Per-pixel moments of raw head outputs in channel-first layout (see :func:`pixel_moments`).
+
+    ``log_p``, ``aleatoric_k``, ``epistemic_k``: ``[N, K, ...]``; ``aleatoric``, ``epistemic``: ``[N, ...]``
+    (the per-pixel maps of :class:`Moments`); ``component``: ``argmax_k p_ik`` (int64, ``[N, ...]``).
+    """
+
+    log_p: Tensor
+    aleatoric_k: Tensor
+    epistemic_k: Tensor
+    aleatoric: Tensor
+    epistemic: Tensor
+
+    @property
+    def p(self) -> Tensor:
+        """Responsibilities ``p_ik`` ``[N, K, ...]``."""
+        return self.log_p.exp()
+
+    @property
+    def component(self) -> Tensor:
+        return self.log_p.argmax(1)
+
+
+def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.0) -> PixelMoments:  # noqa: N803
+    """The per-pixel uncertainties of :func:`moments` straight from a network's channel-first head output.
+
+    ``mog`` is ``[N, 4K, ...]`` laid out as ``[logits_1..K, nu_raw_1..K, alpha_raw_1..K, beta_raw_1..K]`` on
+    axis 1 (the raw layout of :func:`activate` without ``gamma``, channels first, as convolutions produce it).
+    The activations are those of :func:`from_parts` (with the floor of :func:`alpha_floor_raw`: ``alpha =
+    alpha_min + softplus(alpha_raw) + EPS``), the calibration of :func:`rescale` (``beta -> scale^2 beta``),
+    and the variances those of :class:`Moments`: ``aleatoric = sum_k p_ik beta_ik / (alpha_ik - 1)`` (paper
+    Eq. ``aleatoric_component`` weighted by the pixel's ``p_ik``) and ``epistemic = sum_k p_ik beta_ik /
+    (nu_ik (alpha_ik - 1))`` (Eq. ``epistemic`` with the pixel's ``p_ik``). Equal to ``moments(rescale(
+    activate(...)))`` up to float rounding, without moving the component axis last: reductions over a
+    channel-first axis are several times faster on CPU than over a strided last axis (inference hot path).
+    """
+    if K < 1 or mog.dim() < 2 or mog.shape[1] != 4 * K:
+        raise InvalidInputError(f"pixel_moments: expected [N, 4K = {4 * K}, ...] raw outputs, got {tuple(mog.shape)}")
+    if not (scale > 0 and math.isfinite(scale)):
+        raise OptionError(f"calibration scale must be a positive finite number, got {scale}")
+    if not (alpha_min >= 1.0 and math.isfinite(alpha_min)):
+        raise OptionError(f"alpha_min must be a finite number >= 1, got {alpha_min}")
+    logits, nu_raw, alpha_raw, beta_raw = mog.split(K, 1)
+    log_p = F.log_softmax(logits, 1)
+    p = log_p.exp()
+    nu = F.softplus(nu_raw) + EPS
+    alpha = torch.clamp(alpha_min + F.softplus(alpha_raw) + EPS, max=ALPHA_MAX)
+    beta = F.softplus(beta_raw) + EPS
+    if scale != 1.0:
+        beta = beta * (scale * scale)
+    aleatoric_k = beta / (alpha - 1.0)
+    epistemic_k = aleatoric_k / nu
+    return PixelMoments(log_p=log_p, aleatoric_k=aleatoric_k, epistemic_k=epistemic_k,
+                        aleatoric=(p * aleatoric_k).sum(1), epistemic=(p * epistemic_k).sum(1))
 
 
 def mixture_cdf(params: MoGParams, y: Tensor) -> Tensor:

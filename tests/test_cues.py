@@ -104,6 +104,71 @@ def test_cue_model_keeps_gamma_and_replaces_the_uncertainty(small_pair):
     assert not torch.allclose(a["mog_raw"][..., 1:], b["mog_raw"][..., 1:])
 
 
+@pytest.mark.parametrize("blend", [False, True])
+def test_cue_model_inference_path_equals_the_training_path(small_pair, blend):
+    """No-grad inference builds the branch's log variance row chunk by row chunk from the 1/2-resolution head
+    and writes gamma into the upsampled head output; with gradients on, the plain full-resolution path runs.
+    Both give the same outputs."""
+    from stereo_unc.models.registry import create_model
+
+    torch.manual_seed(1)
+    cfg = {"K": 3, "width": 8, "levels": 3, "unc_branch": True, "alpha_min": 2.0, "cue_head": True,
+           "cue_blend": blend}
+    model = create_model("hybrid-sgbm", cfg).eval()
+    with torch.no_grad():  # a blend weight that is not ~0.95 everywhere
+        model.cue.net[-1].weight.normal_(0, 0.3)
+    left, right, _ = small_pair
+    lt = torch.from_numpy(left).permute(2, 0, 1)[None].float() / 255
+    rt = torch.from_numpy(right).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        fast = model(lt, rt, max_disp=32)
+    slow = model(lt, rt, max_disp=32)
+    torch.testing.assert_close(fast["disp"], slow["disp"].detach(), rtol=0, atol=1e-5)
+    torch.testing.assert_close(fast["mog_raw"], slow["mog_raw"].detach(), rtol=1e-5, atol=1e-5)
+
+
+def test_branch_log_variance_in_row_chunks_equals_the_whole_map():
+    import torch.nn.functional as F
+
+    from stereo_unc.models.hybrid import _log_variance, branch_log_variance, upsample2_rows
+
+    g = torch.Generator().manual_seed(2)
+    t = torch.randn(1, 6, 37, 29, generator=g)
+    full = F.interpolate(t, size=(74, 58), mode="bilinear", align_corners=False)
+    for r0, r1 in [(0, 64), (64, 74), (3, 17), (0, 74), (73, 74)]:
+        torch.testing.assert_close(upsample2_rows(t, r0, r1), full[..., r0:r1, :], rtol=0, atol=1e-6)
+    half = torch.randn(2, 4 * 3, 20, 16, generator=g) * 2
+    whole = _log_variance(F.interpolate(half, size=(40, 32), mode="bilinear", align_corners=False), 3, 2.0)
+    torch.testing.assert_close(branch_log_variance(half, 3, 2.0, (40, 32), rows=7), whole, rtol=0, atol=1e-5)
+    with pytest.raises(ValueError):
+        branch_log_variance(half, 3, 2.0, (41, 32))
+
+
+def test_predictor_moment_maps_in_row_chunks_equal_moments():
+    """Predictor._moment_maps (channel-first, ROW_CHUNK rows at a time) against mogel.moments on the whole map,
+    core rows included (the sums behind the image-level summary)."""
+    from stereo_unc import mogel
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.models.hybrid import ROW_CHUNK
+
+    p = Predictor.__new__(Predictor)
+    p.K, p.calibration_scale = 4, 1.2
+    g = torch.Generator().manual_seed(5)
+    h, w = ROW_CHUNK * 2 + 11, 9
+    nchw = torch.randn(1, 1 + 4 * 4, h, w, generator=g, dtype=torch.float64) * 2
+    raw = nchw.permute(0, 2, 3, 1)[0]
+    sums: dict = {}
+    maps = p._moment_maps(raw, (5, h - 20), sums)
+    ref = mogel.moments(mogel.rescale(mogel.activate(raw, 4), 1.2))
+    np.testing.assert_allclose(maps["aleatoric"], ref.aleatoric.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(maps["epistemic"], ref.epistemic.numpy(), rtol=1e-6)
+    np.testing.assert_array_equal(maps["components"], ref.component.numpy())
+    core = mogel.activate(raw[5 : h - 20], 4)
+    np.testing.assert_allclose(sums["p"], core.p.reshape(-1, 4).sum(0).numpy(), rtol=1e-9)
+    np.testing.assert_allclose(sums["ent"][0], float(-(core.p * core.log_p).sum()), rtol=1e-9)
+    assert sums["n"][0] == (h - 25) * w
+
+
 def _toy_scene(seed: int, kind: str):
     """A cached scene whose error is large exactly where cue channel 0 is high."""
     from stereo_unc.training.cue_fit import CachedScene

@@ -354,3 +354,33 @@ def test_interval_rejects_bad_level() -> None:
     for bad in (0.0, 1.0, 1.5, -0.1):
         with pytest.raises(OptionError, match="level"):
             M.interval(pr, bad)
+
+
+@pytest.mark.parametrize("alpha_min", [1.0, 2.0])
+def test_pixel_moments_equal_moments_of_rescaled_activation(alpha_min: float) -> None:
+    """The channel-first inference path (pixel_moments) gives the per-pixel maps of moments(rescale(activate))."""
+    g = torch.Generator().manual_seed(3)
+    K, h, w = 5, 7, 9  # noqa: N806
+    mog = torch.randn(2, 4 * K, h, w, generator=g, dtype=torch.float64) * 3.0
+    gamma = torch.rand(2, 1, h, w, generator=g, dtype=torch.float64) * 40.0
+    floored = torch.cat([mog[:, : 2 * K], M.alpha_floor_raw(mog[:, 2 * K : 3 * K], alpha_min),
+                         mog[:, 3 * K :]], 1)
+    ref = M.moments(M.rescale(M.activate(torch.cat([gamma, floored], 1).permute(0, 2, 3, 1), K), 1.3))
+    got = M.pixel_moments(mog, K, scale=1.3, alpha_min=alpha_min)
+    torch.testing.assert_close(got.aleatoric, ref.aleatoric, rtol=1e-9, atol=0)
+    torch.testing.assert_close(got.epistemic, ref.epistemic, rtol=1e-9, atol=0)
+    torch.testing.assert_close(got.aleatoric_k, ref.aleatoric_k.permute(0, 3, 1, 2), rtol=1e-9, atol=0)
+    assert torch.equal(got.component, ref.component)
+    with pytest.raises(InvalidInputError):
+        M.pixel_moments(mog[:, :-1], K)
+    with pytest.raises(OptionError):
+        M.pixel_moments(mog, K, scale=0.0)
+
+
+def test_moments_without_mask_equals_all_true_mask() -> None:
+    g = torch.Generator().manual_seed(4)
+    params = M.activate(torch.randn(6, 5, 1 + 4 * 3, generator=g), 3)
+    a = M.moments(params)
+    b = M.moments(params, torch.ones(6, 5, dtype=torch.bool))
+    for name in ("pi", "epistemic_image", "aleatoric_image", "entropy"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name))

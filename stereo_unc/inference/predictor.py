@@ -136,8 +136,11 @@ class Predictor:
     """
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
-                 downsample: int | None = None, amp: bool = False, loaded: LoadedWeights | None = None) -> None:
-        """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``."""
+                 downsample: int | None = None, amp: bool = False, loaded: LoadedWeights | None = None,
+                 exposure: bool = True) -> None:
+        """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``.
+        ``exposure``: bring under-exposed pairs up by one common gain before a model sees them
+        (stereo_unc.inference.exposure; never for SGBM, the plain comparator)."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -162,6 +165,7 @@ class Predictor:
         self.K = api.mog_k(self.model) if self.model is not None else None
         #: post-hoc scale of the predictive distribution fitted at export (1 = none), see mogel.rescale
         self.calibration_scale = float(getattr(getattr(self.model, "cfg", None), "calibration_scale", 1.0))
+        self.exposure = exposure and self.model is not None
 
     @property
     def name(self) -> str:
@@ -254,6 +258,7 @@ class Predictor:
         h, w = left.shape[:2]
         sx = W / w
         t = time.perf_counter()
+        left, right = self._exposure(left, right, meta)
         md = self._range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap)
@@ -265,6 +270,16 @@ class Predictor:
         pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
         pred.meta["predictor"] = self.describe()
         return pred
+
+    def _exposure(self, left: np.ndarray, right: np.ndarray, meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """Under-exposed pairs brought up by one common gain (stereo_unc.inference.exposure), noted in ``meta``."""
+        if not self.exposure:
+            return left, right
+        from stereo_unc.inference.exposure import normalise_exposure
+
+        left, right, g = normalise_exposure(left, right)
+        meta["exposure"] = g.record()
+        return left, right
 
     @staticmethod
     def _range(left: np.ndarray, right: np.ndarray, max_disp: int | None, sx: float, meta: dict[str, Any]) -> int:
@@ -307,8 +322,11 @@ class Predictor:
         t_all = time.perf_counter()
         metas, mds, priors = [], [], []
         t_sgbm = 0.0
-        for left, right in zip(lefts, rights, strict=True):
+        lefts, rights = list(lefts), list(rights)
+        for i, (left, right) in enumerate(zip(lefts, rights, strict=True)):
             meta: dict[str, Any] = {"input_size": [left.shape[1], left.shape[0]], "scale": 1.0}
+            left, right = self._exposure(left, right, meta)
+            lefts[i], rights[i] = left, right
             mds.append(self._range(left, right, max_disp, 1.0, meta))
             metas.append(meta)
             if self.has_sgbm_prior:
@@ -352,19 +370,43 @@ class Predictor:
             maps["occlusion"] = out["occ"][i].float().cpu().numpy()
         if self.K and "mog_raw" in out:
             raw = out["mog_raw"][i].float()
-            params = mogel.rescale(mogel.activate(raw, self.K), self.calibration_scale)
-            m = mogel.moments(params)
-            maps["aleatoric"] = m.aleatoric.cpu().numpy().astype(np.float32)
-            maps["epistemic"] = m.epistemic.cpu().numpy().astype(np.float32)
-            maps["components"] = m.component.cpu().numpy().astype(np.int16)
-            c0, c1 = core if core is not None else (0, raw.shape[0])
-            sums["n"] = np.array([(c1 - c0) * raw.shape[1]], dtype=np.float64)
-            for key, v in (("p", params.p), ("epi_k", m.epistemic_k), ("ale_k", m.aleatoric_k)):
-                sums[key] = v[c0:c1].reshape(-1, self.K).double().sum(0).cpu().numpy()
-            sums["ent"] = np.array([float(-(params.p[c0:c1] * params.log_p[c0:c1]).sum())])
+            maps.update(self._moment_maps(raw, core, sums))
             if keep_params:
                 maps["_raw"] = raw.cpu().numpy()
         return maps
+
+    def _moment_maps(self, raw: torch.Tensor, core: tuple[int, int] | None,
+                     sums: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Aleatoric, epistemic and component maps of one image's raw output [H,W,1+4K], ``ROW_CHUNK`` rows at
+        a time (mogel.pixel_moments on the channel-first view: the model permutes its [N,1+4K,H,W] result, and
+        the component axis reduces far faster there than as a strided last axis; chunks keep the K-channel
+        temporaries small), and into ``sums`` the sums over the ``core`` rows that the summary needs."""
+        from stereo_unc.models.hybrid import ROW_CHUNK
+
+        h, w = raw.shape[:2]
+        nchw = raw.permute(2, 0, 1)[None, 1:]
+        ale = np.empty((h, w), np.float32)
+        epi = np.empty((h, w), np.float32)
+        comp = np.empty((h, w), np.int16)
+        c0, c1 = core if core is not None else (0, h)
+        acc = {key: torch.zeros(self.K, dtype=torch.float64) for key in ("p", "epi_k", "ale_k")}
+        ent = 0.0
+        for r0 in range(0, h, ROW_CHUNK):
+            r1 = min(h, r0 + ROW_CHUNK)
+            m = mogel.pixel_moments(nchw[..., r0:r1, :], self.K, self.calibration_scale)
+            ale[r0:r1] = m.aleatoric[0].cpu().numpy()
+            epi[r0:r1] = m.epistemic[0].cpu().numpy()
+            comp[r0:r1] = m.component[0].cpu().numpy()
+            a, b = max(r0, c0) - r0, min(r1, c1) - r0  # the core rows inside this chunk
+            if b > a:
+                p = m.p[..., a:b, :]
+                for key, v in (("p", p), ("epi_k", m.epistemic_k[..., a:b, :]), ("ale_k", m.aleatoric_k[..., a:b, :])):
+                    acc[key] += v.sum((0, 2, 3), dtype=torch.float64).cpu()
+                ent -= float((p * m.log_p[..., a:b, :]).sum(dtype=torch.float64))
+        sums["n"] = np.array([(c1 - c0) * w], dtype=np.float64)
+        sums.update({key: v.numpy() for key, v in acc.items()})
+        sums["ent"] = np.array([ent])
+        return {"aleatoric": ale, "epistemic": epi, "components": comp}
 
     def _run(self, left: np.ndarray, right: np.ndarray, md: int, keep_params: bool,
              timings: dict[str, float], tile_rows: int | None = None,

@@ -216,9 +216,11 @@ class RefineUNet(nn.Module):
         if mog:
             self.mog_head = nn.Sequential(_conv(chans[0], chans[0]), nn.Conv2d(chans[0], 4 * cfg.K, 1))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+    def forward(self, x: torch.Tensor, mog_full: bool = True
+                ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
         """Residual [N,1,H,W], MoG-EL raw parameters [N,4K,H,W] (each None where this U-Net was built without
-        that output) and the full-resolution features f0."""
+        that output) and the full-resolution features f0. ``mog_full=False``: the MoG-EL parameters at the
+        head's own 1/2 resolution [N,4K,H/2,W/2] (H, W multiples of 2^levels), before the bilinear upsampling."""
         f0 = self.full(x)
         feats = [self.to_half(f0)]
         for d in self.down:
@@ -230,7 +232,9 @@ class RefineUNet(nn.Module):
             y = u(torch.cat([y, skip], 1))
         mog = res = None
         if self.mog_head is not None:
-            mog = F.interpolate(self.mog_head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
+            mog = self.mog_head(y)
+            if mog_full:
+                mog = F.interpolate(mog, size=x.shape[-2:], mode="bilinear", align_corners=False)
         if self.res_head is not None and self.fuse is not None:
             yf = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
             res = self.res_head(self.fuse(torch.cat([yf, f0], 1)))
@@ -347,41 +351,102 @@ class HybridStereo(nn.Module):
                 extra = torch.cat([extra, cost_curve_features(gl, gr, g, max_disp, r)], 1)
             if ph or pw:
                 extra = F.pad(extra, (0, pw, 0, ph), mode="replicate")
-            mog = self.unc(torch.cat([x, extra], 1))[1]
+            if self.cue is not None and not torch.is_grad_enabled():
+                # inference: the cue head reads only the branch's log variance; build it row chunk by row
+                # chunk from the 1/2-resolution head (same values, no full-size 4K-channel tensors)
+                half = self.unc(torch.cat([x, extra], 1), mog_full=False)[1]
+                assert half is not None
+                mog = branch_log_variance(half, self.cfg.K, self.cfg.alpha_min, x.shape[-2:])
+            else:
+                mog = self.unc(torch.cat([x, extra], 1))[1]
         assert mog is not None
         mog = mog[..., :h, :w]
         if self.head is not None:
             mog = mog + self.head(torch.cat([x[..., :h, :w], f0[..., :h, :w], at_gamma], 1))
+        k = self.cfg.K
+        raw = None
         if self.cue is not None:
-            mog = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
-            if self.cfg.cue_blend:
-                mog, wl = mog[:, :-1], mog[:, -1:]
-                gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
+            cue_half = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
+            if not torch.is_grad_enabled():
+                # inference: upsample [blend logit (or a spare channel), MoG-EL] as one map and write gamma into
+                # channel 0, so the full-resolution output is allocated once (no concatenation copy)
+                first = cue_half[:, -1:] if self.cfg.cue_blend else torch.zeros_like(cue_half[:, :1])
+                raw = F.interpolate(torch.cat([first, cue_half[:, : 4 * k]], 1), size=(h, w), mode="bilinear",
+                                    align_corners=False)
+                if self.cfg.cue_blend:
+                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, raw[:, :1].clone())
+                raw[:, :1] = gamma
+                mog = raw[:, 1:]
+            else:
+                mog = F.interpolate(cue_half, size=(h, w), mode="bilinear", align_corners=False)
+                if self.cfg.cue_blend:
+                    mog, wl = mog[:, :-1], mog[:, -1:]
+                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
+        if raw is None:
+            raw = torch.cat([gamma, mog], 1)
         if self.cfg.alpha_min != 1.0:
-            k = self.cfg.K
-            mog = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
-                             mog[:, 3 * k :]], 1)
-        raw = torch.cat([gamma, mog], 1).permute(0, 2, 3, 1)
+            floored = mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min)
+            if torch.is_grad_enabled():
+                raw = torch.cat([raw[:, : 1 + 2 * k], floored, raw[:, 1 + 3 * k :]], 1)
+            else:  # inference: no second full-size copy
+                raw[:, 1 + 2 * k : 1 + 3 * k] = floored
+        raw = raw.permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
     def _cue_mog(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
                  gamma: torch.Tensor, mog: torch.Tensor, at_gamma: torch.Tensor, prior_right: torch.Tensor | None,
                  max_disp: int) -> torch.Tensor:
-        """The cue head's MoG-EL raw parameters [N,4K,H,W], from the classical cues and the branch's ``mog``."""
+        """The cue head's outputs at its 1/2 resolution (CueHead.half: MoG-EL raw parameters [N,4K,.,.] and,
+        with ``cue_blend``, the blend logit last), from the classical cues and the branch's ``mog`` (raw
+        parameters, or already its log variance [N,1,H,W])."""
         assert self.cue is not None
         if prior_right is None:
             prior_right = sgbm_right_prior(left, right, max_disp)
-        k = self.cfg.K
-        base = mog
-        if self.cfg.alpha_min != 1.0:
-            base = torch.cat([mog[:, : 2 * k], mogel.alpha_floor_raw(mog[:, 2 * k : 3 * k], self.cfg.alpha_min),
-                              mog[:, 3 * k :]], 1)
-        m = mogel.moments(mogel.activate(torch.cat([gamma, base], 1).permute(0, 2, 3, 1), k))
-        log_var = torch.log(m.aleatoric + m.epistemic + 1e-6).unsqueeze(1)
+        if mog.shape[1] == 1:  # already the log variance (branch_log_variance, inference)
+            log_var = mog
+        else:
+            log_var = _log_variance(mog, self.cfg.K, self.cfg.alpha_min)
         cues = cue_features(left, d0, valid, gamma.detach(), prior_right.to(left.dtype), at_gamma, log_var)
         if getattr(self, "keep_cues", False):  # stereo_unc.training.cue_fit caches the cue maps
             self.last_cues, self.last_prior = cues.detach(), d0.detach()
-        return self.cue(cues.detach())
+        return self.cue.half(cues.detach())
+
+
+#: rows per chunk where full-resolution MoG-EL maps are built piecewise (inference memory)
+ROW_CHUNK = 64
+
+
+def _log_variance(mog: torch.Tensor, k: int, alpha_min: float) -> torch.Tensor:
+    """``log(aleatoric + epistemic + 1e-6)`` [N,1,...] of raw head outputs [N,4K,...] (mogel.pixel_moments)."""
+    m = mogel.pixel_moments(mog, k, alpha_min=alpha_min)
+    return torch.log(m.aleatoric + m.epistemic + 1e-6).unsqueeze(1)
+
+
+def upsample2_rows(t: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
+    """Rows ``r0:r1`` of ``F.interpolate(t, scale 2, bilinear, align_corners=False)`` for [N,C,h,w] ``t``,
+    computed from the input rows they read (one more on each side) only: the values of the whole upsampling
+    to float rounding (output row y reads input rows floor((y + 1/2) / 2 - 1/2) and the next one, and an exact
+    factor 2 keeps those coordinates when a slab is upsampled on its own)."""
+    h = t.shape[-2]
+    a = max(0, r0 // 2 - 1)
+    b = min(h, (r1 + 1) // 2 + 1)
+    up = F.interpolate(t[..., a:b, :], size=(2 * (b - a), 2 * t.shape[-1]), mode="bilinear", align_corners=False)
+    return up[..., r0 - 2 * a : r1 - 2 * a, :]
+
+
+def branch_log_variance(half: torch.Tensor, k: int, alpha_min: float, size: torch.Size | tuple[int, int],
+                        rows: int = ROW_CHUNK) -> torch.Tensor:
+    """The log total variance [N,1,H,W] of a head's 1/2-resolution raw output ``half`` [N,4K,H/2,W/2] after its
+    bilinear upsampling to ``size`` (exactly twice the size), built ``rows`` output rows at a time: equal to
+    :func:`_log_variance` of the upsampled map, without holding that 4K-channel full-resolution map."""
+    hh, ww = int(size[0]), int(size[1])
+    if (hh, ww) != (2 * half.shape[-2], 2 * half.shape[-1]):
+        raise ValueError(f"branch_log_variance: size {hh}x{ww} is not twice {tuple(half.shape[-2:])}")
+    out = half.new_empty((half.shape[0], 1, hh, ww))
+    for r0 in range(0, hh, rows):
+        r1 = min(hh, r0 + rows)
+        out[..., r0:r1, :] = _log_variance(upsample2_rows(half, r0, r1), k, alpha_min)
+    return out
 
 
 def _row_neighbours(d0: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, ...]:
