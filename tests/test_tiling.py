@@ -137,10 +137,11 @@ def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch
     img = tmp_path / "l.png"
     cv2.imwrite(str(img), np.zeros((1000, 100, 3), np.uint8))
     monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)  # 1 kB per pixel
-    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=100 * 600 * 1000 / 2**30)  # 600-row bands fit
+    whole = 4 * 40 * 100 * 1000  # the image's own maps, beside every band (check_memory)
+    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 600 * 1000 + whole) / 2**30)  # 600-row bands
     plan = run.check_memory(p, img, opts)
     assert plan is not None and plan.overlap == 192 and plan.rows + 2 * 192 <= 600
-    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=100 * 400 * 1000 / 2**30)  # 400 rows: 192 too wide
+    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + whole) / 2**30)  # 192 too wide
     plan = run.check_memory(p, img, opts)
     assert plan is not None and DEFAULT_OVERLAP <= plan.overlap < 192 and plan.rows >= 64
     assert plan.rows + 2 * plan.overlap <= 400

@@ -89,16 +89,21 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
 
     - every model: decoded images, the SGBM range pass and the outputs, ~``4 * 40`` bytes per pixel;
     - hybrid: the full-resolution refinement input, census bits, the local cost and the U-Net features
-      (``4 * (150 + 8 * width)`` bytes per pixel), the MoG-EL parameters and moments (``4 * 24 * K``),
-      SGBM's path buffers (``16 * D`` per image column) and, for the census / learned priors, the
+      (``4 * (40 + 8 * width)`` bytes per pixel), two full-resolution maps of the MoG-EL head (``4 * 2 *
+      (4K + 1)``: the moments are taken in row chunks, stereo_unc.inference.predictor), the cue maps of a cue
+      head (``4 * (12 + 2 * radius + 2)``), SGBM's path buffers (``16 * D`` per image column) and, for the
+      census / learned priors, the
       1/4-resolution cost volume (``4 * 4 * agg_channels * D / 4 / 16`` per pixel); with ``unc_curve`` the
       half-resolution census bits (``4 * 16`` per pixel) and eight 16 MB row chunks of the cost curve;
     - STTR: full-resolution tokenizer features (``4 * 3 * up_dim``) and the epipolar attention,
       ``4 * 3 * nheads * (W / s)^2 * (H / s)``.
 
-    Measured on CPU (growth of ru_maxrss over one predict, torch 2.13, max_disp 64): hybrid-sgbm K=3 width=8
-    at 512x256 117 MB (estimate 228 MB); K=20 width=16 at 512x256 239 MB (464), at 1024x512 669 MB (1661);
-    cv-census 285 MB (496); cv-learned at max_disp 128 218 MB (528). STTR's term is not measured.
+    Measured on CPU (peak ru_maxrss of one untiled predict in a fresh process, torch 2.13, max_disp 256,
+    2964 px wide, 200 and 400 rows): the shipped cue-head default grows by 1.17 KB per pixel (estimate 1.57),
+    the previous default (no cue head) by 1.31 KB (estimate 1.48), over ~470 MB for the interpreter, torch and
+    SGBM. Older measurements (max_disp 64): cv-census 285 MB at 512x256 (estimate 496); cv-learned at max_disp
+    128 218 MB (528). STTR's term is not measured. For bands, :func:`check_memory` adds the whole image's own
+    maps (``4 * 40`` bytes per pixel of the image) to each band's estimate.
     """
     w = max(1, round(width * scale)) if scale != 1.0 else width
     h = max(1, round(height * scale)) if scale != 1.0 else height
@@ -113,7 +118,9 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
     if predictor.family == "hybrid":
         width_c = int(getattr(cfg, "width", 16))
         k = int(getattr(cfg, "K", 20))
-        total += 4 * (150 + 8 * width_c) * px + 4 * 24 * k * px + 16 * d * w
+        total += 4 * (40 + 8 * width_c) * px + 4 * 2 * (4 * k + 1) * px + 16 * d * w
+        if getattr(cfg, "cue_head", False):  # the cue maps (stereo_unc.models.cues.cue_features)
+            total += 4 * (12 + 2 * int(getattr(cfg, "radius", 4)) + 2) * px
         if getattr(cfg, "prior", "sgbm") != "sgbm":
             total += 4 * 4 * int(getattr(cfg, "agg_channels", 16)) * (d / 4) * px / 16
         if getattr(cfg, "unc_curve", False):  # half-resolution census bits + the row chunks of the cost curve
@@ -205,8 +212,11 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     if limit is None:
         return forced
 
+    whole = 4 * 40 * w * h * (opts.scale * opts.scale)  # the image's own maps, alive beside every band
+
     def need(width: int, height: int) -> int:
-        return estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
+        band = estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
+        return band if height >= h else int(band + whole)
 
     if opts.tile:
         if need(w, min(h, opts.tile + 2 * ov)) > limit:
