@@ -29,14 +29,17 @@ def _tiny(seed: int = 0, mog_k: int | None = None, cfg=TINY):
     return build_sttr(cfg, mog_k).eval()
 
 
-@pytest.mark.parametrize("cross,causal,chunk", [(False, False, 1), (True, False, 10**9), (True, True, 1)])
-def test_fast_attention_matches_reference(cross: bool, causal: bool, chunk: int) -> None:
+@pytest.mark.parametrize("cross,causal,chunk,w", [(False, False, 1, 13), (True, False, 10**9, 13), (True, True, 1, 13),
+                                                 (False, False, 10**9, 70), (True, True, 10**5, 75),
+                                                 (True, False, 1, 97)])
+def test_fast_attention_matches_reference(cross: bool, causal: bool, chunk: int, w: int) -> None:
+    """Chunked, blocked attention == the official term-by-term computation (one block at W = 13; several,
+    with and without padding, at W = 70, 75, 97; one row per chunk and several)."""
     torch.manual_seed(1)
     mha = MultiheadAttentionRelative(32, 4).double()
     mha.chunk_bytes = chunk  # 1 byte -> one row per chunk
     with torch.no_grad():
         mha.in_proj_bias.normal_()
-    w = 13
     q = torch.randn(5, w, 32, dtype=torch.float64)
     k = torch.randn(5, w, 32, dtype=torch.float64) if cross else None
     pos = relative_sine_encoding(w, 3 * w, 32).double()
@@ -49,6 +52,26 @@ def test_fast_attention_matches_reference(cross: bool, causal: bool, chunk: int)
         out2, raw2 = mha(q, k, pos, causal=causal)
     assert raw2 is None
     torch.testing.assert_close(out2, ref_out, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("causal", [False, True])
+def test_fast_attention_gradients_match_reference(causal: bool) -> None:
+    """The autograd path (no reused buffers, no in-place ops) gives the reference's gradients."""
+    torch.manual_seed(2)
+    mha = MultiheadAttentionRelative(16, 2).double()
+    mha.chunk_bytes = 1
+    w = 41  # two blocks, padded
+    q = torch.randn(3, w, 16, dtype=torch.float64, requires_grad=True)
+    k = torch.randn(3, w, 16, dtype=torch.float64, requires_grad=True)
+    pos = relative_sine_encoding(w, 3 * w, 16).double()
+    out, raw = mha(q, k, pos, causal=causal, need_raw=True)
+    ref_out, ref_raw = attention_reference(mha, q, k, pos, causal=causal)
+    gy, gr = torch.randn_like(out), torch.randn_like(raw)
+    fin = torch.isfinite(ref_raw)
+    grads = torch.autograd.grad((out * gy).sum() + (raw[fin] * gr[fin]).sum(), (q, k, mha.in_proj_weight))
+    ref = torch.autograd.grad((ref_out * gy).sum() + (ref_raw[fin] * gr[fin]).sum(), (q, k, mha.in_proj_weight))
+    for g, gref in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, gref, rtol=1e-9, atol=1e-9)
 
 
 def test_pair_batchnorm() -> None:

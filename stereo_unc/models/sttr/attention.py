@@ -6,36 +6,63 @@ Official semantics (``MultiheadAttentionRelative``): for query i and key j of on
 
 where ``q_r, k_r`` are the query/key projections (with bias) of the positional encoding ``P[W - 1 - i + j]``
 and ``q, q_r`` are scaled by ``head_dim ** -0.5``. The official code gathers a [W, W, C] table of encodings
-and projects it (O(W^2 C^2) per call) and materialises every term at full size. Here the projections are taken
-once per distinct distance ([2W - 1, C]), the two relative terms are plain matrix products against those
-([W, 2W - 1]) read back through a skewed strided view (the "relative shift"), and rows are processed in chunks
-so the working set stays small; softmax and the value product go through the fused
-``scaled_dot_product_attention`` with the relative terms as an additive bias.
+and projects it (O(W^2 C^2) per call) and materialises every term at full size.
+
+Here the projections are taken once per distinct distance ([2W - 1, C]). With the queries taken in reverse
+order (i' = W - 1 - i) both relative terms become Hankel matrices, ``a[i', j] = q'_i' . k_r[i' + j]`` and
+``b[i', j] = k_j . q_r[i' + j]``, so each is a matrix product against a *window* of the distance table read
+back through a skewed strided view (the "relative shift"). The queries (for ``a``) and the keys (for ``b``) are
+split into blocks of about :data:`BLOCK` positions, and each block is multiplied only by the W + B - 1
+distances it needs, instead of all 2W - 1 (about 1.1x the needed products at W = 416 instead of 2x). The two
+skewed views are added into one bias buffer (``b`` read transposed, in B-long contiguous runs), and softmax and
+the value product go through the fused ``scaled_dot_product_attention`` with that bias.
+
+Work is done per head and per chunk of rows sized so the temporaries (about ``chunk_bytes``) stay in the
+per-core cache; at inference (no autograd) every temporary is a reused buffer written with ``out=``.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-#: bytes of temporaries per chunk of rows (relative-term products and the bias); tune for cache / memory.
-# Measured at 384x1248, stride 3, 2 threads: 16 MB 20.7 s, 32 MB 20.9 s, 64 MB 22.6 s, 256 MB 42 s.
-DEFAULT_CHUNK_BYTES = 16 * 2**20
-
-
-def _skew_views(a_: Tensor, b_: Tensor, w: int) -> tuple[Tensor, Tensor]:
-    """Views [B0, B1, W, W] of ``a_[..., i, W-1-i+j]`` and ``b_[..., j, W-1+i-j]`` (both [B0, B1, W, 2W-1])."""
-    b0, b1 = a_.shape[:2]
-    sa, sb = (a_.stride(0), a_.stride(1)), (b_.stride(0), b_.stride(1))
-    av = a_.as_strided((b0, b1, w, w), (*sa, 2 * w - 2, 1), a_.storage_offset() + w - 1)
-    bv = b_.as_strided((b0, b1, w, w), (*sb, 1, 2 * w - 2), b_.storage_offset() + w - 1)
-    return av, bv
+#: bytes of temporaries per (head, chunk of rows): the two windowed relative products and the bias.
+DEFAULT_CHUNK_BYTES = 3 * 2**20
+#: target block length (positions) of the windowed relative products; W <= BLOCK is one block (all 2W - 1).
+BLOCK = 32
 
 
 def causal_mask(w: int, device: torch.device | None = None) -> Tensor:
     """Boolean [W, W] mask that is True where key j > query i (official upper-triangular -inf mask)."""
     return torch.ones(w, w, dtype=torch.bool, device=device).triu_(1)
+
+
+def block_layout(w: int, block: int = BLOCK) -> tuple[int, int]:
+    """(number of blocks, block length) covering ``w`` positions with blocks of about ``block``.
+
+    The padded length ``nb * bl`` exceeds ``w`` by less than ``nb``; one block (``bl = w``) when ``w <= block``.
+    """
+    nb = max(1, math.ceil(w / block))
+    return nb, math.ceil(w / nb)
+
+
+def _blocked(x: Tensor, nb: int, bl: int) -> Tensor:
+    """[E, R, W, c] -> [E, nb, R, bl, c] (positions zero-padded to nb * bl), contiguous."""
+    e, r, w, hd = x.shape
+    if nb * bl > w:
+        x = F.pad(x, (0, 0, 0, nb * bl - w))
+    return x.view(e, r, nb, bl, hd).permute(0, 2, 1, 3, 4).contiguous()
+
+
+def _windows(t: Tensor, nb: int, bl: int) -> Tensor:
+    """Block p's window ``t[..., p * bl : p * bl + nb * bl + bl - 1]`` of t [E, c, L]: view [E, nb, c, window]."""
+    e, hd, length = t.shape
+    win = nb * bl + bl - 1
+    assert (nb - 1) * bl + win <= length
+    return t.as_strided((e, nb, hd, win), (t.stride(0), bl * t.stride(2), t.stride(1), t.stride(2)))
 
 
 class MultiheadAttentionRelative(nn.Module):
@@ -64,9 +91,11 @@ class MultiheadAttentionRelative(nn.Module):
             k, v = F.linear(key, self.in_proj_weight[c:], self.in_proj_bias[c:]).chunk(2, dim=-1)
         return q, k, v
 
-    def _heads(self, x: Tensor) -> Tensor:
+    def _heads(self, x: Tensor, reverse: bool = False) -> Tensor:
+        """[R, W, C] -> [E, R, W, c] contiguous (positions reversed if ``reverse``)."""
         r, w, _ = x.shape
-        return x.reshape(r, w, self.num_heads, self.head_dim).permute(2, 0, 1, 3).contiguous()  # [E, R, W, c]
+        x = x.reshape(r, w, self.num_heads, self.head_dim).permute(2, 0, 1, 3)
+        return x.flip(2).contiguous() if reverse else x.contiguous()
 
     def forward(self, query: Tensor, key: Tensor | None = None, pos: Tensor | None = None,
                 causal: bool = False, need_out: bool = True,
@@ -88,44 +117,79 @@ class MultiheadAttentionRelative(nn.Module):
         e, hd = self.num_heads, self.head_dim
         scaling = float(hd) ** -0.5
         q, k, v = self._project(query, key)
-        q = self._heads(q * scaling)
+        # queries reversed (i' = W - 1 - i): both relative terms are then Hankel in (i', j)
+        q = self._heads(q * scaling, reverse=True)
         k = self._heads(k)
         v = self._heads(v)
-        kr_t = qrf_t = None
+        grad = torch.is_grad_enabled()
+        dt, dev = q.dtype, q.device
+        nb, bl = block_layout(w)
+        wp = nb * bl
+        win = wp + bl - 1
+        qb = kb = krw = qrw = None
         if pos is not None:
             qr, kr = F.linear(pos, self.in_proj_weight[:2 * c], self.in_proj_bias[:2 * c]).chunk(2, dim=-1)
-            kr_t = kr.reshape(2 * w - 1, e, hd).permute(1, 2, 0).contiguous()  # [E, c, 2W-1]
-            qrf_t = (qr * scaling).flip(0).reshape(2 * w - 1, e, hd).permute(1, 2, 0).contiguous()
-        mask = causal_mask(w, query.device) if causal else None
-        out = torch.empty(e, r, w, hd, dtype=q.dtype, device=q.device) if need_out else None
-        raw = torch.empty(r, w, w, dtype=q.dtype, device=q.device) if need_raw else None
-        # all heads, rc rows per chunk, so the temporaries stay within chunk_bytes
-        per_row = 5 * e * w * w * q.element_size()
+            length = (nb - 1) * bl + win  # >= 2W - 1; distances past 2W - 2 are zero padding (never read back)
+            pad = (0, length - (2 * w - 1))
+            kr_t = F.pad(kr.reshape(2 * w - 1, e, hd).permute(1, 2, 0), pad).contiguous()  # [E, c, L]
+            qr_t = F.pad((qr * scaling).reshape(2 * w - 1, e, hd).permute(1, 2, 0), pad).contiguous()
+            krw, qrw = _windows(kr_t, nb, bl), _windows(qr_t, nb, bl)  # [E, nb, c, win]
+            qb, kb = _blocked(q, nb, bl), _blocked(k, nb, bl)  # [E, nb, R, bl, c]
+        mask = causal_mask(w, dev).flip(0) if causal else None  # in the reversed query order
+        out = torch.empty(e, r, w, hd, dtype=dt, device=dev) if need_out else None
+        raw = torch.zeros(r, w, w, dtype=dt, device=dev) if need_raw else None
+        per_row = (2 * wp * win + wp * wp + (w * w if need_raw else 0)) * q.element_size()
         rc = max(1, min(r, self.chunk_bytes // max(per_row, 1)))
-        for r0 in range(0, r, rc):
-            qs, ks, vs = q[:, r0:r0 + rc], k[:, r0:r0 + rc], v[:, r0:r0 + rc]  # [E, n, W, c]
-            n = qs.shape[1]
-            bias = None
-            if kr_t is not None and qrf_t is not None:
-                a_ = torch.bmm(qs.reshape(e, n * w, hd), kr_t).view(e, n, w, 2 * w - 1)
-                b_ = torch.bmm(ks.reshape(e, n * w, hd), qrf_t).view(e, n, w, 2 * w - 1)
-                av, bv = _skew_views(a_, b_, w)
-                bias = torch.add(av, bv)
-                del a_, b_, av, bv
-            if need_raw or mask is not None:
-                logits = torch.matmul(qs, ks.transpose(-1, -2))
-                if bias is not None:
-                    logits += bias
-                if mask is not None:
-                    logits.masked_fill_(mask, float("-inf"))
-                if raw is not None:
-                    raw[r0:r0 + n] = logits.sum(0)
-                if out is not None:
-                    out[:, r0:r0 + n] = torch.matmul(torch.softmax(logits, dim=-1), vs)
-            elif out is not None:  # the fused (flash) CPU kernel
-                out[:, r0:r0 + n] = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=bias, scale=1.0)
+        bufs: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+        for h in range(e):
+            for r0 in range(0, r, rc):
+                n = min(rc, r - r0)
+                qs, ks, vs = q[h:h + 1, r0:r0 + n], k[h:h + 1, r0:r0 + n], v[h:h + 1, r0:r0 + n]  # [1, n, W, c]
+                bias = None
+                if qb is not None and kb is not None and krw is not None and qrw is not None:
+                    qh = qb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
+                    kh = kb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
+                    if grad:
+                        a_, b_ = torch.bmm(qh, krw[h]), torch.bmm(kh, qrw[h])
+                        bias_full = None
+                    else:
+                        if n not in bufs:
+                            bufs[n] = (torch.empty(nb, n * bl, win, dtype=dt, device=dev),
+                                       torch.empty(nb, n * bl, win, dtype=dt, device=dev),
+                                       torch.empty(n, wp, wp, dtype=dt, device=dev))
+                        a_, b_, bias_full = bufs[n]
+                        torch.bmm(qh, krw[h], out=a_)
+                        torch.bmm(kh, qrw[h], out=b_)
+                    # a[n, (p, s), (p2, s2)] = a_[p, n, s, s + p2 bl + s2]; b likewise with (i', j) swapped
+                    sa = (bl * win, n * bl * win, win + 1, bl, 1)  # strides of (n, p, s, p2, s2)
+                    av = a_.as_strided((n, nb, bl, nb, bl), sa)
+                    bv = b_.as_strided((n, nb, bl, nb, bl), (bl * win, bl, 1, n * bl * win, win + 1))
+                    if bias_full is None:
+                        bias_full = (av + bv).reshape(n, wp, wp)
+                    else:
+                        torch.add(av, bv, out=bias_full.view(n, nb, bl, nb, bl))
+                    bias = bias_full[None, :, :w, :w]
+                if need_raw or mask is not None:
+                    logits = torch.matmul(qs, ks.transpose(-1, -2))
+                    if bias is not None:
+                        logits = logits + bias if grad else logits.add_(bias)
+                    if mask is not None:
+                        logits = logits.masked_fill(mask, float("-inf")) if grad else logits.masked_fill_(mask,
+                                                                                                          float("-inf"))
+                    if raw is not None:
+                        if grad:
+                            raw = raw.index_add(0, torch.arange(r0, r0 + n, device=dev), logits[0])
+                        else:
+                            raw[r0:r0 + n] += logits[0]
+                    if out is not None:
+                        out[h:h + 1, r0:r0 + n] = torch.matmul(torch.softmax(logits, dim=-1), vs)
+                elif out is not None:  # the fused (flash) CPU kernel
+                    out[h:h + 1, r0:r0 + n] = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=bias, scale=1.0)
+        if raw is not None:
+            raw = raw.flip(1)
         if out is not None:
-            out = F.linear(out.permute(1, 2, 0, 3).reshape(r, w, c), self.out_proj.weight, self.out_proj.bias)
+            out = F.linear(out.flip(2).permute(1, 2, 0, 3).reshape(r, w, c), self.out_proj.weight,
+                           self.out_proj.bias)
         return out, raw
 
 
