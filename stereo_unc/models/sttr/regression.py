@@ -58,6 +58,35 @@ def low_res_disparity(attn_ot: Tensor) -> tuple[Tensor, Tensor]:
     return disp, 1.0 - norm.squeeze(-1)
 
 
+#: bytes of one row chunk of the optimal transport at inference (each image row is transported on its own).
+OT_CHUNK_BYTES = 2 * 2**20
+
+
+def transport_rows(raw_attn: Tensor, phi: Tensor, iters: int,
+                   chunk_bytes: int = OT_CHUNK_BYTES) -> tuple[Tensor, Tensor, Tensor]:
+    """Sinkhorn plan and low-res disparity/occlusion, a few image rows at a time (inference only).
+
+    Every row's transport is independent, so each chunk runs :func:`sinkhorn_log` and :func:`low_res_disparity`
+    exactly as the whole batch would (same values), while its temporaries (about ten [W'+1, W'+1] maps per row)
+    stay in cache instead of streaming [N, H', W'+1, W'+1] tensors through memory some 60 times.
+
+    Returns (attn_ot_log [N, H', W'+1, W'+1], disparity [N, H', W'], occlusion [N, H', W']).
+    """
+    n, h, w, _ = raw_attn.shape
+    log_ot = torch.empty(n, h, w + 1, w + 1, dtype=raw_attn.dtype, device=raw_attn.device)
+    disp = torch.empty(n, h, w, dtype=raw_attn.dtype, device=raw_attn.device)
+    occ = torch.empty_like(disp)
+    rc = max(1, chunk_bytes // max(1, (w + 1) ** 2 * raw_attn.element_size()))
+    for i in range(n):
+        for r0 in range(0, h, rc):
+            sl = slice(r0, min(h, r0 + rc))
+            lo = sinkhorn_log(raw_attn[i:i + 1, sl], phi, iters)
+            log_ot[i:i + 1, sl] = lo
+            d, o = low_res_disparity(lo[..., :-1, :-1].exp())
+            disp[i:i + 1, sl], occ[i:i + 1, sl] = d, o
+    return log_ot, disp, occ
+
+
 class RegressionHead(nn.Module):
     """OT + window regression + nearest upsampling + CAL (names ``phi``, ``cal``)."""
 
@@ -76,10 +105,13 @@ class RegressionHead(nn.Module):
         h, w = full_size
         w_low = raw_attn.shape[-1]
         scale = w / float(w_low)
-        log_ot = sinkhorn_log(raw_attn, self.phi, self.sinkhorn_iters)
-        attn_ot = log_ot[..., :-1, :-1].exp()
-        disp_low, occ_low = low_res_disparity(attn_ot)
-        del attn_ot
+        if torch.is_grad_enabled():
+            log_ot = sinkhorn_log(raw_attn, self.phi, self.sinkhorn_iters)
+            attn_ot = log_ot[..., :-1, :-1].exp()
+            disp_low, occ_low = low_res_disparity(attn_ot)
+            del attn_ot
+        else:
+            log_ot, disp_low, occ_low = transport_rows(raw_attn, self.phi, self.sinkhorn_iters)
         disp_low = disp_low * scale
         disp_up = F.interpolate(disp_low[:, None], size=(h, w), mode="nearest")  # [N, 1, H, W]
         occ_up = F.interpolate(occ_low[:, None], size=(h, w), mode="nearest")
@@ -88,9 +120,14 @@ class RegressionHead(nn.Module):
             flat = disp_up.reshape(n, -1)
             mean = flat.mean(1).view(n, 1, 1, 1)
             std = flat.std(1).view(n, 1, 1, 1) + 1e-6
-            disp_n, occ = self.cal((disp_up - mean) / std, (occ_up - 0.5) / 0.5, left)
+            d_in, o_in = (disp_up - mean) / std, (occ_up - 0.5) / 0.5
+            if not torch.is_grad_enabled():
+                # the CAL's small-channel convolutions run about 2x faster on channels-last maps (oneDNN NHWC)
+                cl = torch.channels_last
+                d_in, o_in, left = (x.contiguous(memory_format=cl) for x in (d_in, o_in, left))
+            disp_n, occ = self.cal(d_in, o_in, left)
             disp = disp_n * std + mean
         else:
             disp, occ = disp_up, occ_up
-        return {"disp": disp[:, 0], "occ": occ[:, 0], "disp_low_res": disp_low, "occ_low_res": occ_low,
-                "attn_ot_log": log_ot}
+        return {"disp": disp[:, 0].contiguous(), "occ": occ[:, 0].contiguous(), "disp_low_res": disp_low,
+                "occ_low_res": occ_low, "attn_ot_log": log_ot}

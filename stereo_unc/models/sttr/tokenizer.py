@@ -46,6 +46,29 @@ class DenseBlock(nn.Module):
         return torch.cat(feats[1:], 1)
 
 
+def copy_rows(dst: Tensor, src: Tensor) -> Tensor:
+    """``dst.copy_(src)`` for [N, C, H, W] tensors, one image row at a time; returns ``dst``.
+
+    Between channels-last and channels-first layouts the copy is a transposition; done whole, PyTorch's strided
+    copy runs out of cache (about 6x slower at 128 channels x 512 columns); row by row each piece fits.
+    Falls back to one ``copy_`` when autograd records the copy or the layouts already agree.
+    """
+    if (src.dim() != 4 or (torch.is_grad_enabled() and src.requires_grad)
+            or (src.stride(1) == 1) == (dst.stride(1) == 1)):
+        return dst.copy_(src)
+    for r in range(src.shape[2]):
+        dst[:, :, r].copy_(src[:, :, r])
+    return dst
+
+
+def to_layout(x: Tensor, channels_last: bool) -> Tensor:
+    """``x`` [N, C, H, W] in channels-last or channels-first memory (a row-wise copy when it changes)."""
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    if x.is_contiguous(memory_format=fmt):
+        return x
+    return copy_rows(torch.empty_like(x, memory_format=fmt), x)
+
+
 def center_crop(x: Tensor, h: int, w: int) -> Tensor:
     """Crop the centre h x w of x (official ``center_crop``)."""
     y0, x0 = (x.shape[-2] - h) // 2, (x.shape[-1] - w) // 2
@@ -67,9 +90,25 @@ class TransitionUp(nn.Module):
             raise ValueError(f"scale must be 2 or 4, got {scale}")
 
     def forward(self, x: Tensor, skip: Tensor) -> Tensor:
-        """Upsample x, crop to the skip's size, concatenate [up, skip]."""
-        out = center_crop(self.convTrans(x), skip.shape[-2], skip.shape[-1])
-        return torch.cat([out, skip], 1)
+        """Upsample x, crop to the skip's size, concatenate [up, skip] (contiguous, channels-first).
+
+        The transposed convolutions run on channels-last input: oneDNN's NHWC deconvolution gives bit-identical
+        values about twice as fast as the NCHW one (which also reorders its full-size output); the crop and
+        concatenation then write the channels-first result in one copy.
+        """
+        if isinstance(self.convTrans, nn.Sequential):  # ConvT, BN, ConvT: the BN stays channels-first
+            up = to_layout(self.convTrans[0](to_layout(x, True)), False)
+            up = self.convTrans[2](to_layout(self.convTrans[1](up), True))
+        else:
+            up = self.convTrans(to_layout(x, True))
+        up = center_crop(up, skip.shape[-2], skip.shape[-1])
+        n, cu, h, w = up.shape
+        out = torch.empty(n, cu + skip.shape[1], h, w, dtype=up.dtype, device=up.device)
+        if torch.is_grad_enabled() and (up.requires_grad or skip.requires_grad):
+            return torch.cat([up.contiguous(), skip], 1)
+        copy_rows(out[:, :cu], up)
+        out[:, cu:].copy_(skip)
+        return out
 
 
 class DoubleConv(nn.Module):
@@ -84,15 +123,33 @@ class DoubleConv(nn.Module):
         self.double_conv = nn.Sequential(*layers)
 
     def forward(self, x: Tensor, rows: Tensor | None = None, cols: Tensor | None = None) -> Tensor:
-        """Full-resolution stack; the final ReLU is applied only at the sampled rows/cols (if given)."""
+        """Full-resolution stack; the final ReLU is applied only at the sampled rows/cols (if given).
+
+        Evenly spaced rows/cols (the model's ``arange(s // 2, size, s)``) are taken as a strided view instead
+        of a gather over the full-resolution map.
+        """
         mods = list(self.double_conv)
         for m in mods[:-1]:
             x = m(x)
-        if cols is not None:
-            x = x.index_select(3, cols)
-        if rows is not None:
-            x = x.index_select(2, rows)
-        return mods[-1](x)
+        for dim, idx in ((3, cols), (2, rows)):
+            if idx is None:
+                continue
+            step = _as_slice(idx, x.shape[dim])
+            x = x.index_select(dim, idx) if step is None else x.narrow(dim, 0, x.shape[dim])[
+                (slice(None),) * dim + (step,)]
+        return mods[-1](x.contiguous())
+
+
+def _as_slice(idx: Tensor, size: int) -> slice | None:
+    """``idx`` as an equivalent slice when it is an increasing arithmetic progression within [0, size)."""
+    if idx.dim() != 1 or idx.numel() == 0 or idx.device.type == "meta":
+        return None
+    vals = idx.tolist()
+    start = vals[0]
+    step = vals[1] - vals[0] if len(vals) > 1 else 1
+    if step < 1 or start < 0 or vals[-1] >= size or vals != list(range(start, start + step * len(vals), step)):
+        return None
+    return slice(start, start + step * (len(vals) - 1) + 1, step)
 
 
 class Tokenizer(nn.Module):
