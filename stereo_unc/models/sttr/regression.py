@@ -35,6 +35,34 @@ def sinkhorn_log(attn: Tensor, phi: Tensor, iters: int) -> Tensor:
     return out
 
 
+def _logsumexp_(x: Tensor, dim: int) -> Tensor:
+    """``torch.logsumexp(x, dim)`` with the same operations (so the same values), overwriting ``x``."""
+    m = x.amax(dim, keepdim=True)
+    m.masked_fill_(m.abs() == float("inf"), 0)
+    return x.sub_(m).exp_().sum(dim).log_().add_(m.squeeze(dim))
+
+
+def sinkhorn_log_nograd(attn: Tensor, phi: Tensor, iters: int) -> Tensor:
+    """:func:`sinkhorn_log` with one reused scratch map instead of two new ones per iteration (inference)."""
+    n, h, w, _ = attn.shape
+    marginal = torch.cat([torch.ones([w]), torch.tensor([w]).float()]) / (2 * w)
+    log_mu = marginal.log().to(attn.device).expand(n, h, w + 1)
+    sim = torch.empty(n, h, w + 1, w + 1, dtype=attn.dtype, device=attn.device)
+    sim[..., :w, :w] = attn
+    sim[..., :w, w] = phi.to(attn.dtype)
+    sim[..., w, :] = phi.to(attn.dtype)
+    u = torch.zeros_like(log_mu)
+    v = torch.zeros_like(log_mu)
+    tmp = torch.empty_like(sim)
+    for _ in range(iters):
+        v = log_mu - _logsumexp_(torch.add(sim, u.unsqueeze(3), out=tmp), 2)
+        u = log_mu - _logsumexp_(torch.add(sim, v.unsqueeze(2), out=tmp), 3)
+    out = sim.add_(u.unsqueeze(3))
+    out += v.unsqueeze(2)
+    out += torch.log(torch.tensor(2.0 * w, dtype=out.dtype, device=out.device))
+    return out
+
+
 def low_res_disparity(attn_ot: Tensor) -> tuple[Tensor, Tensor]:
     """3-px window regression around the argmax of each left pixel's matches (official, inference branch).
 
@@ -80,7 +108,7 @@ def transport_rows(raw_attn: Tensor, phi: Tensor, iters: int,
     for i in range(n):
         for r0 in range(0, h, rc):
             sl = slice(r0, min(h, r0 + rc))
-            lo = sinkhorn_log(raw_attn[i:i + 1, sl], phi, iters)
+            lo = sinkhorn_log_nograd(raw_attn[i:i + 1, sl], phi, iters)
             log_ot[i:i + 1, sl] = lo
             d, o = low_res_disparity(lo[..., :-1, :-1].exp())
             disp[i:i + 1, sl], occ[i:i + 1, sl] = d, o
