@@ -17,8 +17,9 @@ distances it needs, instead of all 2W - 1 (about 1.1x the needed products at W =
 skewed views are added into one bias buffer (``b`` read transposed, in B-long contiguous runs), and softmax and
 the value product go through the fused ``scaled_dot_product_attention`` with that bias.
 
-Work is done per head and per chunk of rows sized so the temporaries (about ``chunk_bytes``) stay in the
-per-core cache; at inference (no autograd) every temporary is a reused buffer written with ``out=``.
+Work is done per head and per chunk of rows sized so the temporaries (about ``chunk_bytes``, scaled up with
+the thread count, see :func:`scaled_budget`) stay in the per-core cache; at inference (no autograd) every
+temporary is a reused buffer written with ``out=``.
 """
 
 from __future__ import annotations
@@ -33,6 +34,17 @@ from torch import Tensor, nn
 DEFAULT_CHUNK_BYTES = 3 * 2**20
 #: target block length (positions) of the windowed relative products; W <= BLOCK is one block (all 2W - 1).
 BLOCK = 32
+
+
+def scaled_budget(nbytes: int) -> int:
+    """A per-chunk byte budget scaled by the square of the intra-op thread count.
+
+    Chunks sized for one core's cache are many small operations; with more threads each one is a fork/join
+    of the whole pool, which costs more than the cache gains (measured at 2 threads on a busy 2-core machine:
+    3 MB chunks 36 ms/row, 12 MB 22 ms/row at W = 416), so more threads get proportionally larger chunks.
+    """
+    t = max(1, torch.get_num_threads())
+    return int(nbytes) * t * t
 
 
 def causal_mask(w: int, device: torch.device | None = None) -> Tensor:
@@ -139,7 +151,7 @@ class MultiheadAttentionRelative(nn.Module):
         out = torch.empty(e, r, w, hd, dtype=dt, device=dev) if need_out else None
         raw = torch.zeros(r, w, w, dtype=dt, device=dev) if need_raw else None
         per_row = (2 * wp * win + wp * wp + (w * w if need_raw else 0)) * q.element_size()
-        rc = max(1, min(r, self.chunk_bytes // max(per_row, 1)))
+        rc = max(1, min(r, scaled_budget(self.chunk_bytes) // max(per_row, 1)))
         bufs: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
         for h in range(e):
             for r0 in range(0, r, rc):

@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .attention import scaled_budget
 from .cal import ContextAdjustmentLayer
 
 
@@ -104,7 +105,7 @@ def transport_rows(raw_attn: Tensor, phi: Tensor, iters: int,
     log_ot = torch.empty(n, h, w + 1, w + 1, dtype=raw_attn.dtype, device=raw_attn.device)
     disp = torch.empty(n, h, w, dtype=raw_attn.dtype, device=raw_attn.device)
     occ = torch.empty_like(disp)
-    rc = max(1, chunk_bytes // max(1, (w + 1) ** 2 * raw_attn.element_size()))
+    rc = max(1, scaled_budget(chunk_bytes) // max(1, (w + 1) ** 2 * raw_attn.element_size()))
     for i in range(n):
         for r0 in range(0, h, rc):
             sl = slice(r0, min(h, r0 + rc))
