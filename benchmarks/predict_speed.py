@@ -66,6 +66,35 @@ def _warm(weights: str, threads: int, repeats: int) -> dict[str, Any]:
             "target_s": 3.0}
 
 
+def _warm_pair(weights: str, baseline: str, threads: int, repeats: int) -> dict[str, Any]:
+    """Two weights in one process, timed alternately (baseline, weights, baseline, ...) after one warm-up
+    each, so that machine load falls on both alike; the ratio of the medians of the whole call."""
+    import numpy as np
+    import torch
+
+    from stereo_unc.data.samples import motorcycle
+    from stereo_unc.inference.predictor import Predictor
+
+    torch.set_num_threads(threads)
+    left, right = (x[:497] for x in motorcycle())
+    preds = {"baseline": Predictor(baseline, threads=threads), "weights": Predictor(weights, threads=threads)}
+    for p in preds.values():
+        p.predict(left, right)
+    runs: dict[str, list[dict[str, float]]] = {k: [] for k in preds}
+    for _ in range(repeats):
+        for k, p in preds.items():
+            runs[k].append(p.predict(left, right).meta["timings_s"])
+    out: dict[str, Any] = {"size": [741, 497], "threads": threads, "repeats": repeats,
+                           "load_average": list(os.getloadavg())}
+    for k, rs in runs.items():
+        stages = sorted({s for r in rs for s in r})
+        out[k] = {"weights": preds[k].describe()["weights"],
+                  "stages_s": {s: float(np.median([r.get(s, 0) for r in rs])) for s in stages},
+                  "total_runs_s": [r["total"] for r in rs]}
+    out["ratio_total"] = out["weights"]["stages_s"]["total"] / out["baseline"]["stages_s"]["total"]
+    return out
+
+
 def _child_env(tree: str | None) -> dict[str, str]:
     env = dict(os.environ)
     if tree:
@@ -212,12 +241,25 @@ def main() -> None:
     ap.add_argument("--current", default=None, help="with --cold: run this tree instead of the installed code")
     ap.add_argument("--warm-too", action="store_true", help="with --cold: also the warm numbers of each variant")
     ap.add_argument("--warm-blocks", type=int, default=2, help="with --warm-too: child processes per variant")
+    ap.add_argument("--baseline", default=None, help="warm: also these weights, interleaved in one process, and "
+                    "the ratio of the medians (e.g. the previous default: weights/mogel-hybrid-sgbm-robust-unc-k20.pt)")
     ap.add_argument("--out", default=None)
     ap.add_argument("--_warm-child", dest="warm_child", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.cold:
         a.out = a.out or str(RESULTS / "predict_speed_cold.json")
         cold(a)
+        return
+    if a.baseline:
+        from stereo_unc.io.atomic import atomic_write_text
+
+        res = _warm_pair(a.weights, a.baseline, a.threads or 2, a.repeats)
+        atomic_write_text(Path(a.out or RESULTS / "predict_speed_pair.json"), json.dumps(res, indent=2) + "\n",
+                          overwrite=True)
+        for k in ("baseline", "weights"):
+            st = res[k]["stages_s"]
+            print(f"{k:8s} {res[k]['weights']}: " + ", ".join(f"{s} {v:.3f}" for s, v in st.items()))
+        print(f"total median ratio weights / baseline = {res['ratio_total']:.2f} (load {res['load_average'][0]:.1f})")
         return
     res = _warm(a.weights, a.threads or 2, a.repeats)
     if a.warm_child:
