@@ -1,4 +1,5 @@
-"""Post-hoc calibration of the MoG-EL predictive distribution: one scale ``s`` about ``gamma``.
+"""Post-hoc calibration of the MoG-EL predictive distribution: one scale ``s`` about ``gamma`` (:func:`fit_scale`),
+or a variance-dependent factor ``s * V^power`` fitted over several kinds of scene (:func:`fit_scale_power`).
 
 The predictive distribution of a pixel is the Student-t mixture of the paper's Eq. ``predictive`` (all
 components centred on ``gamma``). Scaling it by ``s`` (``stereo_unc.mogel.rescale``: ``beta -> s^2 beta``) keeps
@@ -41,13 +42,18 @@ class Calibration:
 
 
 class _PIT:
-    """F_s(y) for many s without recomputing the standardised residuals (float64 numpy)."""
+    """F_s(y) for many s without recomputing the standardised residuals (float64 numpy). ``power``: residuals
+    also divided by ``V^power`` (V the total variance, stereo_unc.mogel.rescale's per-target factor)."""
 
-    def __init__(self, params: mogel.MoGParams, y: torch.Tensor) -> None:
+    def __init__(self, params: mogel.MoGParams, y: torch.Tensor, power: float = 0.0) -> None:
         with torch.no_grad():
             k = params.K
             g = params.gamma.reshape(-1).double()
-            self.z = ((y.reshape(-1).double() - g)[:, None] / params.scale().reshape(-1, k).double()).numpy()
+            scale = params.scale().reshape(-1, k).double()
+            if power != 0.0:
+                v = mogel.moments(params).total.reshape(-1, 1).double()
+                scale = scale * v.pow(power)
+            self.z = ((y.reshape(-1).double() - g)[:, None] / scale).numpy()
             self.df = params.df().reshape(-1, k).double().numpy()
             self.p = params.p.reshape(-1, k).double().numpy()
 
@@ -95,3 +101,71 @@ def fit_scale(params: mogel.MoGParams, y: torch.Tensor, levels: tuple[float, ...
     fine = np.geomspace(grid[best] / ratio, grid[best] * ratio, 41)
     s_best = float(min(fine, key=lambda s: err(cov(float(s)))))
     return Calibration(scale=s_best, before=cov(1.0), after=cov(s_best), n=int(ok.sum()))
+
+
+@dataclass(frozen=True)
+class GroupCalibration:
+    """``scale`` and ``power`` (stereo_unc.mogel.rescale) fitted over several groups of targets (kinds of
+    scene); ``before`` / ``after``: coverage per group and level at (1, 0) and at the fit; ``n`` per group;
+    ``search``: the best worst-case error found for each power tried."""
+
+    scale: float
+    power: float
+    before: dict[str, dict[float, float]]
+    after: dict[str, dict[float, float]]
+    n: dict[str, int]
+    search: dict[float, float]
+
+    def to_dict(self) -> dict[str, object]:
+        def fmt(c: dict[str, dict[float, float]]) -> dict[str, dict[str, float]]:
+            return {g: {f"{q:g}": round(v, 4) for q, v in cq.items()} for g, cq in c.items()}
+
+        return {"scale": self.scale, "power": self.power, "n": self.n, "coverage_before": fmt(self.before),
+                "coverage_after": fmt(self.after), "worst_error_by_power": {f"{p:g}": round(e, 4)
+                                                                          for p, e in self.search.items()}}
+
+
+def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray,
+                    powers: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3),
+                    levels: tuple[float, ...] = LEVELS, lo: float = 0.25, hi: float = 4.0,
+                    steps: int = 57) -> GroupCalibration:
+    """Fit ``(scale, power)`` so that every group's coverage at every level is as close to nominal as possible:
+    the smallest worst case ``max_{group, q} |cov(q) - q|`` over a log grid of ``steps`` scales in ``[lo, hi]``
+    for each power in ``powers`` (ties: the smallest summed error), the best scale refined once on a grid 8x
+    finer. ``params`` and ``y`` are flat ([n, K] and [n], finite targets); ``groups`` [n] labels the targets
+    (e.g. "kitti", "middlebury"), so that one kind of scene cannot buy its calibration with another's."""
+    if not levels or any(not (0.0 < q < 1.0) for q in levels):
+        raise OptionError(f"calibration levels must lie strictly between 0 and 1, got {levels}")
+    groups = np.asarray(groups)
+    y = torch.as_tensor(y).reshape(-1)
+    if y.numel() == 0 or groups.shape != (y.numel(),) or not bool(torch.isfinite(y).all()):
+        raise OptionError("calibration needs finite targets, one group label each")
+    names = sorted({str(g) for g in groups})
+    masks = {g: groups == g for g in names}
+
+    def cov(pit: _PIT, s: float) -> dict[str, dict[float, float]]:
+        u = pit(s)
+        return {g: {q: coverage_from_pit(u[m], q) for q in levels} for g, m in masks.items()}
+
+    def err(c: dict[str, dict[float, float]]) -> tuple[float, float]:
+        d = [abs(c[g][q] - q) for g in names for q in levels]
+        return max(d), sum(d)
+
+    grid = np.geomspace(lo, hi, steps)
+    ratio = float(grid[1] / grid[0])
+    best: tuple[tuple[float, float], float, float] | None = None
+    search: dict[float, float] = {}
+    for power in powers:
+        pit = _PIT(params, y, power)
+        s0 = float(min(grid, key=lambda s: err(cov(pit, float(s)))))
+        fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
+        s1 = float(min(fine, key=lambda s: err(cov(pit, float(s)))))
+        e = err(cov(pit, s1))
+        search[float(power)] = e[0]
+        if best is None or e < best[0]:
+            best = (e, s1, float(power))
+    assert best is not None
+    _, s_best, p_best = best
+    return GroupCalibration(scale=s_best, power=p_best, before=cov(_PIT(params, y), 1.0),
+                            after=cov(_PIT(params, y, p_best), s_best),
+                            n={g: int(m.sum()) for g, m in masks.items()}, search=search)

@@ -177,20 +177,36 @@ def alpha_floor_raw(alpha_raw: Tensor, alpha_min: float) -> Tensor:
     return x + torch.log(-torch.expm1(-x))
 
 
-def rescale(params: MoGParams, s: float) -> MoGParams:
+def _check_calibration(s: float, power: float) -> None:
+    if not (s > 0 and math.isfinite(s)):
+        raise OptionError(f"calibration scale must be a positive finite number, got {s}")
+    if not (math.isfinite(power) and power > -0.5):
+        raise OptionError(f"calibration power must be a finite number > -0.5, got {power}")
+
+
+def rescale(params: MoGParams, s: float, power: float = 0.0) -> MoGParams:
     """The predictive distribution scaled about ``gamma`` by ``s`` (post-hoc calibration).
 
     Every component's Student-t scale ``sqrt(beta (1 + nu) / (nu alpha))`` is proportional to ``sqrt(beta)``,
     so ``beta -> s^2 beta`` maps ``y - gamma`` to ``s (y - gamma)`` in distribution: the aleatoric and epistemic
     variances (Eq. ``uncertainty``) scale by ``s^2``, the central intervals by ``s``; ``gamma``, ``p``, ``nu``
     and ``alpha`` are unchanged. ``s = 1`` returns ``params`` itself.
+
+    ``power``: the factor becomes per target, ``s * V^power`` with ``V`` its total variance before calibration
+    (aleatoric + epistemic of :func:`moments`), so the calibrated total variance is ``s^2 V^(1 + 2 power)``:
+    still increasing in ``V`` for ``power > -1/2``, so the ranking of uncertainties (Spearman, AUSE) is
+    unchanged, while large and small variances are widened by different amounts (a scale fitted on one kind of
+    scene can over-cover where variances are large and under-cover where they are small).
     """
-    if not (s > 0 and math.isfinite(s)):
-        raise OptionError(f"calibration scale must be a positive finite number, got {s}")
-    if s == 1.0:
+    _check_calibration(s, power)
+    if s == 1.0 and power == 0.0:
         return params
+    f2 = s * s
+    if power != 0.0:
+        v = (params.p * params.beta / (params.alpha - 1.0) * (1.0 + 1.0 / params.nu)).sum(-1, keepdim=True)
+        f2 = f2 * v.pow(2.0 * power)
     return MoGParams(logits=params.logits, p=params.p, gamma=params.gamma, nu=params.nu, alpha=params.alpha,
-                     beta=params.beta * (s * s))
+                     beta=params.beta * f2)
 
 
 def _lgamma_ratio(alpha: Tensor) -> Tensor:
@@ -412,23 +428,24 @@ class PixelMoments:
         return self.log_p.argmax(1)
 
 
-def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.0) -> PixelMoments:  # noqa: N803
+def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.0,  # noqa: N803
+                  power: float = 0.0) -> PixelMoments:
     """The per-pixel uncertainties of :func:`moments` straight from a network's channel-first head output.
 
     ``mog`` is ``[N, 4K, ...]`` laid out as ``[logits_1..K, nu_raw_1..K, alpha_raw_1..K, beta_raw_1..K]`` on
     axis 1 (the raw layout of :func:`activate` without ``gamma``, channels first, as convolutions produce it).
     The activations are those of :func:`from_parts` (with the floor of :func:`alpha_floor_raw`: ``alpha =
-    alpha_min + softplus(alpha_raw) + EPS``), the calibration of :func:`rescale` (``beta -> scale^2 beta``),
-    and the variances those of :class:`Moments`: ``aleatoric = sum_k p_ik beta_ik / (alpha_ik - 1)`` (paper
-    Eq. ``aleatoric_component`` weighted by the pixel's ``p_ik``) and ``epistemic = sum_k p_ik beta_ik /
-    (nu_ik (alpha_ik - 1))`` (Eq. ``epistemic`` with the pixel's ``p_ik``). Equal to ``moments(rescale(
-    activate(...)))`` up to float rounding, without moving the component axis last: reductions over a
-    channel-first axis are several times faster on CPU than over a strided last axis (inference hot path).
+    alpha_min + softplus(alpha_raw) + EPS``), the calibration of :func:`rescale` (``beta -> scale^2 beta``;
+    with ``power``, its per-target factor) and the variances those of :class:`Moments`: ``aleatoric = sum_k
+    p_ik beta_ik / (alpha_ik - 1)`` (paper Eq. ``aleatoric_component`` weighted by the pixel's ``p_ik``) and
+    ``epistemic = sum_k p_ik beta_ik / (nu_ik (alpha_ik - 1))`` (Eq. ``epistemic`` with the pixel's ``p_ik``).
+    Equal to ``moments(rescale(activate(...)))`` up to float rounding, without moving the component axis last:
+    reductions over a channel-first axis are several times faster on CPU than over a strided last axis
+    (inference hot path).
     """
     if K < 1 or mog.dim() < 2 or mog.shape[1] != 4 * K:
         raise InvalidInputError(f"pixel_moments: expected [N, 4K = {4 * K}, ...] raw outputs, got {tuple(mog.shape)}")
-    if not (scale > 0 and math.isfinite(scale)):
-        raise OptionError(f"calibration scale must be a positive finite number, got {scale}")
+    _check_calibration(scale, power)
     if not (alpha_min >= 1.0 and math.isfinite(alpha_min)):
         raise OptionError(f"alpha_min must be a finite number >= 1, got {alpha_min}")
     logits, nu_raw, alpha_raw, beta_raw = mog.split(K, 1)
@@ -437,12 +454,17 @@ def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.
     nu = F.softplus(nu_raw) + EPS
     alpha = torch.clamp(alpha_min + F.softplus(alpha_raw) + EPS, max=ALPHA_MAX)
     beta = F.softplus(beta_raw) + EPS
-    if scale != 1.0:
+    if scale != 1.0 and power == 0.0:
         beta = beta * (scale * scale)
     aleatoric_k = beta / (alpha - 1.0)
     epistemic_k = aleatoric_k / nu
+    aleatoric, epistemic = (p * aleatoric_k).sum(1), (p * epistemic_k).sum(1)
+    if power != 0.0:  # every variance is linear in beta: scale by the per-target factor of rescale
+        f2 = (aleatoric + epistemic).pow(2.0 * power) * (scale * scale)
+        aleatoric, epistemic = aleatoric * f2, epistemic * f2
+        aleatoric_k, epistemic_k = aleatoric_k * f2.unsqueeze(1), epistemic_k * f2.unsqueeze(1)
     return PixelMoments(log_p=log_p, aleatoric_k=aleatoric_k, epistemic_k=epistemic_k,
-                        aleatoric=(p * aleatoric_k).sum(1), epistemic=(p * epistemic_k).sum(1))
+                        aleatoric=aleatoric, epistemic=epistemic)
 
 
 def mixture_cdf(params: MoGParams, y: Tensor) -> Tensor:

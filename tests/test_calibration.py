@@ -93,3 +93,25 @@ def test_predictor_applies_the_scale(tmp_path, small_pair):
     np.testing.assert_allclose(b.aleatoric, 4 * a.aleatoric, rtol=1e-5)
     np.testing.assert_allclose(b.epistemic, 4 * a.epistemic, rtol=1e-5)
     assert Predictor(str(paths[1]), threads=1).describe()["calibration_scale"] == 2.0
+
+
+def test_fit_scale_power_brings_two_kinds_of_scene_to_nominal() -> None:
+    """Targets whose true spread grows like V^0.7 (not V^0.5, as the model says): one scale leaves the group of
+    small variances and the group of large ones on opposite sides of nominal; scale * V^power fixes both."""
+    from stereo_unc.calibration import fit_scale_power
+
+    rng = np.random.default_rng(0)
+    n, K = 6000, 2  # noqa: N806
+    groups = np.array(["a"] * (n // 2) + ["b"] * (n // 2))
+    beta = torch.from_numpy(np.where(groups == "a", 0.5, 20.0)[:, None].repeat(K, 1))
+    params = mogel.MoGParams(logits=torch.zeros(n, K, dtype=torch.float64),
+                             p=torch.full((n, K), 0.5, dtype=torch.float64),
+                             gamma=torch.zeros(n, 1, dtype=torch.float64),
+                             nu=torch.full((n, K), 1.0, dtype=torch.float64),
+                             alpha=torch.full((n, K), 200.0, dtype=torch.float64), beta=beta)
+    v = mogel.moments(params).total.numpy()
+    y = torch.from_numpy(rng.standard_normal(n) * v**0.7)
+    cal = fit_scale_power(params, y, groups, powers=(0.0, 0.1, 0.2, 0.3))
+    assert cal.power == pytest.approx(0.2)
+    assert all(abs(c - q) < 0.03 for g in ("a", "b") for q, c in cal.after[g].items())
+    assert cal.search[0.0] > 0.1 > cal.search[0.2]

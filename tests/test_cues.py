@@ -152,7 +152,7 @@ def test_predictor_moment_maps_in_row_chunks_equal_moments():
     from stereo_unc.models.hybrid import ROW_CHUNK
 
     p = Predictor.__new__(Predictor)
-    p.K, p.calibration_scale = 4, 1.2
+    p.K, p.calibration_scale, p.calibration_power = 4, 1.2, 0.0
     g = torch.Generator().manual_seed(5)
     h, w = ROW_CHUNK * 2 + 11, 9
     nchw = torch.randn(1, 1 + 4 * 4, h, w, generator=g, dtype=torch.float64) * 2

@@ -384,3 +384,19 @@ def test_moments_without_mask_equals_all_true_mask() -> None:
     b = M.moments(params, torch.ones(6, 5, dtype=torch.bool))
     for name in ("pi", "epistemic_image", "aleatoric_image", "entropy"):
         torch.testing.assert_close(getattr(a, name), getattr(b, name))
+
+
+def test_rescale_power_keeps_the_ranking_and_matches_pixel_moments() -> None:
+    g = torch.Generator().manual_seed(6)
+    K = 4  # noqa: N806
+    mog = torch.randn(1, 4 * K, 6, 7, generator=g, dtype=torch.float64) * 2.0
+    gamma = torch.rand(1, 1, 6, 7, generator=g, dtype=torch.float64) * 40.0
+    params = M.activate(torch.cat([gamma, mog], 1).permute(0, 2, 3, 1), K)
+    v = M.moments(params).total
+    cal = M.moments(M.rescale(params, 1.3, power=0.2)).total
+    torch.testing.assert_close(cal, 1.69 * v.pow(1.4), rtol=1e-9, atol=0)
+    assert torch.equal(cal.flatten().argsort(), v.flatten().argsort())  # ranking unchanged
+    got = M.pixel_moments(mog, K, scale=1.3, power=0.2)
+    torch.testing.assert_close(got.aleatoric + got.epistemic, cal, rtol=1e-9, atol=0)
+    with pytest.raises(OptionError):
+        M.rescale(params, 1.0, power=-0.5)

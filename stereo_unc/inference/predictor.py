@@ -165,6 +165,8 @@ class Predictor:
         self.K = api.mog_k(self.model) if self.model is not None else None
         #: post-hoc scale of the predictive distribution fitted at export (1 = none), see mogel.rescale
         self.calibration_scale = float(getattr(getattr(self.model, "cfg", None), "calibration_scale", 1.0))
+        #: with it, the per-pixel factor calibration_scale * V^calibration_power (mogel.rescale)
+        self.calibration_power = float(getattr(getattr(self.model, "cfg", None), "calibration_power", 0.0))
         self.exposure = exposure and self.model is not None
 
     @property
@@ -208,7 +210,8 @@ class Predictor:
     def describe(self) -> dict[str, Any]:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
                 "family": self.family, "K": self.K, "device": str(self.device),
-                **({"calibration_scale": self.calibration_scale} if self.K else {}), **self.loaded.info}
+                **({"calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power}
+                   if self.K else {}), **self.loaded.info}
 
     def _check(self, left: np.ndarray, right: np.ndarray) -> None:
         for name, a in (("left", left), ("right", right)):
@@ -393,7 +396,8 @@ class Predictor:
         ent = 0.0
         for r0 in range(0, h, ROW_CHUNK):
             r1 = min(h, r0 + ROW_CHUNK)
-            m = mogel.pixel_moments(nchw[..., r0:r1, :], self.K, self.calibration_scale)
+            m = mogel.pixel_moments(nchw[..., r0:r1, :], self.K, self.calibration_scale,
+                                    power=self.calibration_power)
             ale[r0:r1] = m.aleatoric[0].cpu().numpy()
             epi[r0:r1] = m.epistemic[0].cpu().numpy()
             comp[r0:r1] = m.component[0].cpu().numpy()
@@ -479,7 +483,7 @@ class Predictor:
             if keep_params and maps.get("_raw") is not None:
                 pred.params = mogel.rescale(
                     mogel.activate(torch.from_numpy(np.ascontiguousarray(maps["_raw"])).float(), self.K),
-                    self.calibration_scale)
+                    self.calibration_scale, self.calibration_power)
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t

@@ -111,6 +111,9 @@ class HybridConfig:
     # Post-hoc calibration (no parameters; set at export from the synthetic validation set): the predictor
     # scales the predictive distribution about gamma by this factor (stereo_unc.mogel.rescale).
     calibration_scale: float = 1.0
+    # With it, the scale becomes per pixel: calibration_scale * V^calibration_power, V the pixel's total variance
+    # (stereo_unc.mogel.rescale; ranking unchanged). Fitted on real pairs (stereo_unc.training.real_calibration).
+    calibration_power: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)

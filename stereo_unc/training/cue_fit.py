@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from stereo_unc import mogel
-from stereo_unc.models.cues import N_BASE_CUES, CueHead
+from stereo_unc.models.cues import CueHead
 from stereo_unc.models.hybrid import blend_disparity, kept_prior_fill
 
 #: index of SGBM's validity among the cue channels (stereo_unc.models.cues.cue_features)
@@ -274,11 +274,6 @@ def export(source: str, head: CueHead, out: str | Path, scale: float, meta: dict
             "step": None, "meta": meta}
     save_atomic(slim, out)
     return sha256_file(Path(out))
-
-
-def cin_for(radius: int) -> int:
-    """Cue channels for a model whose census window has ``2 radius + 1`` offsets."""
-    return N_BASE_CUES + 2 * radius + 2
 
 
 

@@ -1,0 +1,98 @@
+"""Calibrate a model's predictive distribution on the real-dev TRAIN scenes, per kind of scene.
+
+A single scale fitted on KITTI and Middlebury together left the two kinds on opposite sides of nominal
+(validation 68 % coverage: KITTI 65 %, Middlebury 77 %). Middlebury's variances are larger on average, and a
+variance-dependent factor ``scale * V^power`` (stereo_unc.mogel.rescale) can widen small variances more than
+large ones, which a single scale cannot; the ranking of uncertainties does not change (``power > -1/2``).
+``(scale, power)`` is fitted by stereo_unc.calibration.fit_scale_power: the smallest worst coverage error over
+{KITTI, Middlebury} x {68 %, 95 %}, on a random subset of GT pixels of the clean train scenes (the split of
+docs/realdev_split.md; validation scenes are never read here).
+
+    python -m stereo_unc.training.real_calibration --weights default --root ../shared/data/real-dev \\
+        --out weights.pt [--per-scene 10000] [--overwrite]
+
+writes the same weights with ``calibration_scale`` / ``calibration_power`` set and prints the fit as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from stereo_unc import mogel
+
+FIELDS = ("logits", "p", "gamma", "nu", "alpha", "beta")
+
+
+def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int = 0,
+            threads: int | None = None) -> tuple[mogel.MoGParams, torch.Tensor, np.ndarray, list[str]]:
+    """Uncalibrated MoG-EL parameters at ``per_scene`` random GT pixels of every clean train scene: flat
+    params [n, K], GT [n], kind labels [n] and the scene names read."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.realdev import split
+
+    pred = Predictor(weights, threads=threads)
+    pred.calibration_scale, pred.calibration_power = 1.0, 0.0  # the raw distribution
+    rng = np.random.default_rng(seed)
+    parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
+    ys, kinds, names = [], [], []
+    for s in split(root)["train"]:
+        left, right, gt = s.load()
+        out = pred.predict(left, right, keep_params=True)
+        assert out.params is not None
+        ok = np.flatnonzero(np.isfinite(gt).ravel())
+        pick = torch.from_numpy(np.sort(rng.choice(ok, size=min(per_scene, ok.size), replace=False)))
+        for f in FIELDS:
+            t = getattr(out.params, f)
+            parts[f].append(t.reshape(-1, t.shape[-1])[pick])
+        ys.append(torch.from_numpy(gt.ravel()[pick.numpy()]).float())
+        kinds += [s.kind] * len(pick)
+        names.append(f"{s.kind}/{s.name}")
+    flat = mogel.MoGParams(**{f: torch.cat(parts[f]) for f in FIELDS})
+    return flat, torch.cat(ys), np.array(kinds), names
+
+
+def export(weights: str, out: str | Path, scale: float, power: float, meta: dict[str, Any],
+           overwrite: bool = False) -> str:
+    """The weights of ``weights`` with the calibration set, saved to ``out``; returns the sha256."""
+    from stereo_unc.errors import OutputExistsError
+    from stereo_unc.training.checkpoint import save_atomic
+    from stereo_unc.weights import get_record, sha256_file
+
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise OutputExistsError(f"{out} exists; pass --overwrite to replace it")
+    path = Path(weights) if Path(weights).is_file() else get_record(weights).installed_path
+    src = torch.load(path, map_location="cpu", weights_only=False)
+    cfg = {**src["model_config"], "calibration_scale": float(scale), "calibration_power": float(power)}
+    save_atomic({**src, "model_config": cfg, "meta": {**(src.get("meta") or {}), "real_calibration": meta}}, out)
+    return sha256_file(out)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from stereo_unc.calibration import fit_scale_power
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default="default")
+    ap.add_argument("--root", required=True, help="the real-dev folder")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--per-scene", type=int, default=10_000)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--overwrite", action="store_true")
+    a = ap.parse_args(argv)
+    if Path(a.out).exists() and not a.overwrite:
+        raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
+    params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
+    cal = fit_scale_power(params, y, kinds)
+    meta = {**cal.to_dict(), "scenes": names, "split": "docs/realdev_split.md (train)", "per_scene": a.per_scene}
+    digest = export(a.weights, a.out, cal.scale, cal.power, meta, overwrite=a.overwrite)
+    print(json.dumps({"sha256": digest, **meta}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
