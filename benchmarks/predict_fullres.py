@@ -51,7 +51,10 @@ def run_once(tree: str | None, lp: Path, rp: Path, d: Path, a: argparse.Namespac
     if a.max_memory is not None:
         cmd += ["--max-memory", str(a.max_memory)]
     t = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # run from the temporary folder: ``python -m`` puts the working directory first on sys.path, and a checkout's
+    # own stereo_unc there would shadow the reference tree on PYTHONPATH
+    proc = subprocess.Popen(cmd, env=_env(tree), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            cwd=str(d))
     assert proc.stderr is not None
     err = proc.stderr.read()
     _, status, ru = os.wait4(proc.pid, 0)
