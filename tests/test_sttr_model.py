@@ -54,6 +54,31 @@ def test_fast_attention_matches_reference(cross: bool, causal: bool, chunk: int,
     torch.testing.assert_close(out2, ref_out, rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.parametrize("cross,causal,chunk", [(False, False, 1), (True, True, 1), (True, False, 10**9),
+                                               (True, True, 3 * 10**5)])
+def test_fast_attention_worker_threads_match_reference(cross: bool, causal: bool, chunk: int) -> None:
+    """With 2 threads at inference the row chunks go to single-threaded workers: same results (raw rows are
+    accumulated by one worker each), and the thread count is restored afterwards."""
+    torch.manual_seed(3)
+    mha = MultiheadAttentionRelative(32, 4).double()
+    mha.chunk_bytes = chunk
+    w = 45
+    q = torch.randn(7, w, 32, dtype=torch.float64)
+    k = torch.randn(7, w, 32, dtype=torch.float64) if cross else None
+    pos = relative_sine_encoding(w, 3 * w, 32).double()
+    torch.set_num_threads(2)
+    with torch.no_grad():
+        out, raw = mha(q, k, pos, causal=causal, need_raw=True)
+        out2, _ = mha(q, k, pos, causal=causal)
+    assert torch.get_num_threads() == 2
+    torch.set_num_threads(1)
+    with torch.no_grad():
+        ref_out, ref_raw = attention_reference(mha, q, k, pos, causal=causal)
+    torch.testing.assert_close(out, ref_out, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(raw, ref_raw, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(out2, ref_out, rtol=1e-9, atol=1e-9)
+
+
 @pytest.mark.parametrize("causal", [False, True])
 def test_fast_attention_gradients_match_reference(causal: bool) -> None:
     """The autograd path (no reused buffers, no in-place ops) gives the reference's gradients."""

@@ -20,11 +20,16 @@ the value product go through the fused ``scaled_dot_product_attention`` with tha
 Work is done per head and per chunk of rows sized so the temporaries (about ``chunk_bytes``, scaled up with
 the thread count, see :func:`scaled_budget`) stay in the per-core cache; at inference (no autograd) every
 temporary is a reused buffer written with ``out=``.
+At inference with T > 1 threads the row chunks are dealt out to T single-threaded workers (one
+Python thread each, chunks sized for one core; each row is owned by one worker, so the summed logits need
+no locking): no fork/join of the thread pool per small operation (384x1248 stride 3, 2 threads: transformer
+31.5 -> 14.4 s).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 
 import torch
 import torch.nn.functional as F
@@ -75,6 +80,34 @@ def _windows(t: Tensor, nb: int, bl: int) -> Tensor:
     win = nb * bl + bl - 1
     assert (nb - 1) * bl + win <= length
     return t.as_strided((e, nb, hd, win), (t.stride(0), bl * t.stride(2), t.stride(1), t.stride(2)))
+
+
+def _run_single_threaded(fn, parts: list, nthreads: int) -> None:
+    """``fn(part)`` for every part at once, each in its own thread with one intra-op thread.
+
+    The main thread takes the first part; torch's thread count is restored afterwards (it is per thread for
+    OpenMP, but the MKL and ATen defaults are process-wide).
+    """
+    errors: list[BaseException] = []
+
+    def work(part) -> None:
+        try:
+            torch.set_num_threads(1)
+            fn(part)
+        except BaseException as exc:  # re-raised in the caller
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(p,)) for p in parts[1:]]
+    try:
+        for t in threads:
+            t.start()
+        work(parts[0])
+    finally:
+        for t in threads:
+            t.join()
+        torch.set_num_threads(nthreads)
+    if errors:
+        raise errors[0]
 
 
 class MultiheadAttentionRelative(nn.Module):
@@ -151,52 +184,69 @@ class MultiheadAttentionRelative(nn.Module):
         out = torch.empty(e, r, w, hd, dtype=dt, device=dev) if need_out else None
         raw = torch.zeros(r, w, w, dtype=dt, device=dev) if need_raw else None
         per_row = (2 * wp * win + wp * wp + (w * w if need_raw else 0)) * q.element_size()
-        rc = max(1, min(r, scaled_budget(self.chunk_bytes) // max(per_row, 1)))
-        bufs: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
-        for h in range(e):
-            for r0 in range(0, r, rc):
-                n = min(rc, r - r0)
-                qs, ks, vs = q[h:h + 1, r0:r0 + n], k[h:h + 1, r0:r0 + n], v[h:h + 1, r0:r0 + n]  # [1, n, W, c]
-                bias = None
-                if qb is not None and kb is not None and krw is not None and qrw is not None:
-                    qh = qb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
-                    kh = kb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
-                    if grad:
-                        a_, b_ = torch.bmm(qh, krw[h]), torch.bmm(kh, qrw[h])
-                        bias_full = None
-                    else:
-                        if n not in bufs:
-                            bufs[n] = (torch.empty(nb, n * bl, win, dtype=dt, device=dev),
-                                       torch.empty(nb, n * bl, win, dtype=dt, device=dev),
-                                       torch.empty(n, wp, wp, dtype=dt, device=dev))
-                        a_, b_, bias_full = bufs[n]
-                        torch.bmm(qh, krw[h], out=a_)
-                        torch.bmm(kh, qrw[h], out=b_)
-                    # a[n, (p, s), (p2, s2)] = a_[p, n, s, s + p2 bl + s2]; b likewise with (i', j) swapped
-                    sa = (bl * win, n * bl * win, win + 1, bl, 1)  # strides of (n, p, s, p2, s2)
-                    av = a_.as_strided((n, nb, bl, nb, bl), sa)
-                    bv = b_.as_strided((n, nb, bl, nb, bl), (bl * win, bl, 1, n * bl * win, win + 1))
-                    if bias_full is None:
-                        bias_full = (av + bv).reshape(n, wp, wp)
-                    else:
-                        torch.add(av, bv, out=bias_full.view(n, nb, bl, nb, bl))
-                    bias = bias_full[None, :, :w, :w]
-                if need_raw or mask is not None:
-                    logits = torch.matmul(qs, ks.transpose(-1, -2))
-                    if bias is not None:
-                        logits = logits + bias if grad else logits.add_(bias)
-                    if mask is not None:
-                        logits = logits.masked_fill(mask, float("-inf")) if grad else logits.masked_fill_(mask,
-                                                                                                          float("-inf"))
-                    if raw is not None:
+        nthreads = torch.get_num_threads()
+        # inference with several threads: one single-threaded worker per thread, each on its own row chunks
+        # (cache-sized for one core) -- no fork/join of the whole pool per small operation
+        workers = nthreads if (not grad and nthreads > 1 and r > 1 and dev.type == "cpu") else 1
+        if workers > 1:
+            rc = max(1, min(math.ceil(r / workers), self.chunk_bytes // max(per_row, 1)))
+        else:
+            rc = max(1, min(r, scaled_budget(self.chunk_bytes) // max(per_row, 1)))
+        chunks = [(r0, min(rc, r - r0)) for r0 in range(0, r, rc)]
+        workers = min(workers, len(chunks))
+
+        def run(mine: list[tuple[int, int]]) -> None:
+            nonlocal raw
+            bufs: dict[int, tuple[Tensor, Tensor, Tensor]] = {}
+            for h in range(e):
+                for r0, n in mine:
+                    qs, ks, vs = q[h:h + 1, r0:r0 + n], k[h:h + 1, r0:r0 + n], v[h:h + 1, r0:r0 + n]
+                    bias = None
+                    if qb is not None and kb is not None and krw is not None and qrw is not None:
+                        qh = qb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
+                        kh = kb[h, :, r0:r0 + n].reshape(nb, n * bl, hd)
                         if grad:
-                            raw = raw.index_add(0, torch.arange(r0, r0 + n, device=dev), logits[0])
+                            a_, b_ = torch.bmm(qh, krw[h]), torch.bmm(kh, qrw[h])
+                            bias_full = None
                         else:
-                            raw[r0:r0 + n] += logits[0]
-                    if out is not None:
-                        out[h:h + 1, r0:r0 + n] = torch.matmul(torch.softmax(logits, dim=-1), vs)
-                elif out is not None:  # the fused (flash) CPU kernel
-                    out[h:h + 1, r0:r0 + n] = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=bias, scale=1.0)
+                            if n not in bufs:
+                                bufs[n] = (torch.empty(nb, n * bl, win, dtype=dt, device=dev),
+                                           torch.empty(nb, n * bl, win, dtype=dt, device=dev),
+                                           torch.empty(n, wp, wp, dtype=dt, device=dev))
+                            a_, b_, bias_full = bufs[n]
+                            torch.bmm(qh, krw[h], out=a_)
+                            torch.bmm(kh, qrw[h], out=b_)
+                        # a[n, (p, s), (p2, s2)] = a_[p, n, s, s + p2 bl + s2]; b likewise with (i', j) swapped
+                        sa = (bl * win, n * bl * win, win + 1, bl, 1)  # strides of (n, p, s, p2, s2)
+                        av = a_.as_strided((n, nb, bl, nb, bl), sa)
+                        bv = b_.as_strided((n, nb, bl, nb, bl), (bl * win, bl, 1, n * bl * win, win + 1))
+                        if bias_full is None:
+                            bias_full = (av + bv).reshape(n, wp, wp)
+                        else:
+                            torch.add(av, bv, out=bias_full.view(n, nb, bl, nb, bl))
+                        bias = bias_full[None, :, :w, :w]
+                    if need_raw or mask is not None:
+                        logits = torch.matmul(qs, ks.transpose(-1, -2))
+                        if bias is not None:
+                            logits = logits + bias if grad else logits.add_(bias)
+                        if mask is not None:
+                            logits = (logits.masked_fill(mask, float("-inf")) if grad
+                                      else logits.masked_fill_(mask, float("-inf")))
+                        if raw is not None:
+                            if grad:
+                                raw = raw.index_add(0, torch.arange(r0, r0 + n, device=dev), logits[0])
+                            else:
+                                raw[r0:r0 + n] += logits[0]
+                        if out is not None:
+                            out[h:h + 1, r0:r0 + n] = torch.matmul(torch.softmax(logits, dim=-1), vs)
+                    elif out is not None:  # the fused (flash) CPU kernel
+                        out[h:h + 1, r0:r0 + n] = F.scaled_dot_product_attention(qs, ks, vs, attn_mask=bias,
+                                                                                 scale=1.0)
+
+        if workers > 1:
+            _run_single_threaded(run, [chunks[i::workers] for i in range(workers)], nthreads)
+        else:
+            run(chunks)
         if raw is not None:
             raw = raw.flip(1)
         if out is not None:
