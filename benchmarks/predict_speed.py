@@ -43,16 +43,25 @@ STAGES = ("startup", "imports", "load", "read", "range", "sgbm", "network", "mom
 TARGET_COLD_S = 3.0
 
 
+def _bundled_pair(threads: int) -> tuple[Any, Any]:
+    """The bundled Motorcycle pair cropped to 741x497, with torch set to ``threads``."""
+    import torch
+
+    from stereo_unc.data.samples import motorcycle
+
+    torch.set_num_threads(threads)
+    left, right = (x[:497] for x in motorcycle())
+    return left, right
+
+
 def _warm(weights: str, threads: int, repeats: int) -> dict[str, Any]:
     """In-process latency: one warm-up call, then ``repeats`` timed calls."""
     import numpy as np
     import torch
 
-    from stereo_unc.data.samples import motorcycle
     from stereo_unc.inference.predictor import Predictor
 
-    torch.set_num_threads(threads)
-    left, right = (x[:497] for x in motorcycle())
+    left, right = _bundled_pair(threads)
     t = time.perf_counter()
     p = Predictor(weights, threads=threads)
     load_s = time.perf_counter() - t
@@ -70,13 +79,10 @@ def _warm_pair(weights: str, baseline: str, threads: int, repeats: int) -> dict[
     """Two weights in one process, timed alternately (baseline, weights, baseline, ...) after one warm-up
     each, so that machine load falls on both alike; the ratio of the medians of the whole call."""
     import numpy as np
-    import torch
 
-    from stereo_unc.data.samples import motorcycle
     from stereo_unc.inference.predictor import Predictor
 
-    torch.set_num_threads(threads)
-    left, right = (x[:497] for x in motorcycle())
+    left, right = _bundled_pair(threads)
     preds = {"baseline": Predictor(baseline, threads=threads), "weights": Predictor(weights, threads=threads)}
     for p in preds.values():
         p.predict(left, right)

@@ -51,7 +51,7 @@ class _PIT:
             g = params.gamma.reshape(-1).double()
             scale = params.scale().reshape(-1, k).double()
             if power != 0.0:
-                v = mogel.moments(params).total.reshape(-1, 1).double()
+                v = mogel.total_variance(params).reshape(-1, 1).double()
                 scale = scale * v.pow(power)
             self.z = ((y.reshape(-1).double() - g)[:, None] / scale).numpy()
             self.df = params.df().reshape(-1, k).double().numpy()

@@ -54,6 +54,7 @@ __all__ = [
     "mixture_nll",
     "moments",
     "num_raw_channels",
+    "total_variance",
 ]
 
 #: Added to ``softplus`` outputs of ``nu``, ``beta`` and ``alpha - 1`` (float32-safe lower bound).
@@ -177,6 +178,12 @@ def alpha_floor_raw(alpha_raw: Tensor, alpha_min: float) -> Tensor:
     return x + torch.log(-torch.expm1(-x))
 
 
+def total_variance(params: MoGParams) -> Tensor:
+    """Per-target variance of the predictive mixture, ``[...]``: aleatoric + epistemic of :func:`moments`
+    (``sum_k p_k beta_k / (alpha_k - 1) (1 + 1 / nu_k)``), without the image-level summaries."""
+    return (params.p * params.beta / (params.alpha - 1.0) * (1.0 + 1.0 / params.nu)).sum(-1)
+
+
 def _check_calibration(s: float, power: float) -> None:
     if not (s > 0 and math.isfinite(s)):
         raise OptionError(f"calibration scale must be a positive finite number, got {s}")
@@ -203,8 +210,7 @@ def rescale(params: MoGParams, s: float, power: float = 0.0) -> MoGParams:
         return params
     f2 = s * s
     if power != 0.0:
-        v = (params.p * params.beta / (params.alpha - 1.0) * (1.0 + 1.0 / params.nu)).sum(-1, keepdim=True)
-        f2 = f2 * v.pow(2.0 * power)
+        f2 = f2 * total_variance(params).unsqueeze(-1).pow(2.0 * power)
     return MoGParams(logits=params.logits, p=params.p, gamma=params.gamma, nu=params.nu, alpha=params.alpha,
                      beta=params.beta * f2)
 

@@ -98,8 +98,9 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
     - STTR: full-resolution tokenizer features (``4 * 3 * up_dim``) and the epipolar attention,
       ``4 * 3 * nheads * (W / s)^2 * (H / s)``.
 
-    Measured on CPU (peak ru_maxrss of one untiled predict in a fresh process, torch 2.13, max_disp 256,
-    2964 px wide, 200 and 400 rows): the shipped cue-head default grows by 1.17 KB per pixel (estimate 1.57),
+    Measured on CPU (``benchmarks/memory_growth.py``: peak ru_maxrss of one untiled predict in a fresh process,
+    torch 2.13, max_disp 256, 2964 px wide, 200 and 400 rows): the shipped cue-head default grows by 1.2 KB per
+    pixel (estimate 1.57),
     the previous default (no cue head) by 1.31 KB (estimate 1.48), over ~470 MB for the interpreter, torch and
     SGBM. Older measurements (max_disp 64): cv-census 285 MB at 512x256 (estimate 496); cv-learned at max_disp
     128 218 MB (528). STTR's term is not measured. For bands, :func:`check_memory` adds the whole image's own
