@@ -158,7 +158,7 @@ def test_predictor_moment_maps_in_row_chunks_equal_moments():
     nchw = torch.randn(1, 1 + 4 * 4, h, w, generator=g, dtype=torch.float64) * 2
     raw = nchw.permute(0, 2, 3, 1)[0]
     sums: dict = {}
-    maps = p._moment_maps(raw, (5, h - 20), sums)
+    maps = p._moment_maps(lambda r0, r1: nchw[:, 1:, r0:r1, :], h, w, (5, h - 20), sums)
     ref = mogel.moments(mogel.rescale(mogel.activate(raw, 4), 1.2))
     np.testing.assert_allclose(maps["aleatoric"], ref.aleatoric.numpy(), rtol=1e-6)
     np.testing.assert_allclose(maps["epistemic"], ref.epistemic.numpy(), rtol=1e-6)
@@ -251,3 +251,55 @@ def test_exported_cue_weights_load_and_predict(tmp_path, small_pair):
     # an untrained blend head starts at sigmoid(3) of the way from the prior to the source's gamma
     assert np.abs(b.disparity - a.disparity).mean() < 0.2
     assert np.isfinite(b.epistemic).all() and b.meta["predictor"]["calibration_scale"] == 1.3
+
+
+def test_interpolate_rows_equals_the_whole_upsampling_for_any_size():
+    import torch.nn.functional as F
+
+    from stereo_unc.models.hybrid import interpolate_rows
+
+    g = torch.Generator().manual_seed(3)
+    for (h, w), (hh, ww) in [((20, 16), (40, 32)), ((21, 17), (41, 33)), ((5, 7), (41, 13)), ((30, 30), (31, 29))]:
+        t = torch.randn(2, 3, h, w, generator=g)
+        full = F.interpolate(t, size=(hh, ww), mode="bilinear", align_corners=False)
+        for r0 in range(0, hh, 7):
+            r1 = min(hh, r0 + 7)
+            torch.testing.assert_close(interpolate_rows(t, (hh, ww), r0, r1), full[..., r0:r1, :], rtol=0, atol=2e-6)
+
+
+@pytest.mark.parametrize("blend", [False, True])
+def test_predictor_half_resolution_path_equals_the_full_map(small_pair, blend):
+    """The predictor runs a cue-head model with ``half_mog`` (parameters at 1/2 resolution, upsampled row chunk by
+    row chunk into the moments); the model's full-resolution ``mog_raw`` gives the same maps and parameters. Odd
+    image sizes (the head's 1/2 resolution is then not exactly half)."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.models.registry import create_model
+    from stereo_unc.weights import LoadedWeights
+
+    torch.manual_seed(2)
+    cfg = {"K": 3, "width": 8, "levels": 3, "unc_branch": True, "alpha_min": 2.0, "cue_head": True,
+           "cue_blend": blend}
+    model = create_model("hybrid-sgbm", cfg).eval()
+    with torch.no_grad():
+        for prm in model.cue.parameters():
+            prm.add_(torch.randn_like(prm) * 0.2)
+    left, right, _ = small_pair
+    left, right = np.ascontiguousarray(left[:-1, :-3]), np.ascontiguousarray(right[:-1, :-3])
+    pred = Predictor(loaded=LoadedWeights(model, "t", "", "t"))
+    half = pred.predict(left, right, max_disp=32, keep_params=True)
+    assert model.half_mog is False  # only set while the predictor's own forward runs
+
+    class Full(Predictor):
+        def forward(self, *a, **k):  # the model's own full-resolution output
+            return api.forward(self.model, *a[:2], max_disp=a[2], prior_disp=a[3][0], prior_valid=a[3][1],
+                               prior_right=a[3][2])
+
+    from stereo_unc.models import api
+
+    full = Full(loaded=LoadedWeights(model, "t", "", "t")).predict(left, right, max_disp=32, keep_params=True)
+    np.testing.assert_allclose(half.disparity, full.disparity, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(half.aleatoric, full.aleatoric, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(half.epistemic, full.epistemic, rtol=1e-4, atol=1e-6)
+    assert (half.components != full.components).mean() < 1e-3  # ties may flip at float rounding
+    for f in ("p", "nu", "alpha", "beta", "gamma"):
+        torch.testing.assert_close(getattr(half.params, f), getattr(full.params, f), rtol=1e-4, atol=1e-5)

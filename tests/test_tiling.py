@@ -137,7 +137,7 @@ def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch
     img = tmp_path / "l.png"
     cv2.imwrite(str(img), np.zeros((1000, 100, 3), np.uint8))
     monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)  # 1 kB per pixel
-    whole = 4 * 40 * 100 * 1000  # the image's own maps, beside every band (check_memory)
+    whole = run.WHOLE_IMAGE_BYTES * 100 * 1000  # the image's own maps, beside every band (check_memory)
     opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 600 * 1000 + whole) / 2**30)  # 600-row bands
     plan = run.check_memory(p, img, opts)
     assert plan is not None and plan.overlap == 192 and plan.rows + 2 * 192 <= 600
@@ -149,3 +149,15 @@ def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch
     with torch.no_grad():
         pred = p.predict(left, left, max_disp=16, tile_rows=plan.rows, tile_overlap=plan.overlap)
     assert pred.meta["tiling"]["overlap"] == plan.overlap
+
+
+def test_balanced_rows_keep_the_band_count_and_even_out_the_bands():
+    from stereo_unc.inference.tiling import balanced_rows, plan_bands
+
+    for h, rows in [(1988, 976), (1988, 663), (1000, 300), (100, 64), (517, 500)]:
+        b = balanced_rows(h, rows)
+        assert b % 16 == 0 and b <= max(16, rows // 16 * 16)
+        assert len(plan_bands(h, b)) == len(plan_bands(h, rows))
+        cores = [x.c1 - x.c0 for x in plan_bands(h, b)]
+        assert max(cores) - min(cores) < 16 * len(cores)
+    assert balanced_rows(1988, 976) == 672  # 3 bands of 672, 672, 644 rather than 976, 976, 36

@@ -9,12 +9,14 @@ disparity range used and how it was chosen, the image-level MoG-EL summary).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from stereo_unc import mogel
 from stereo_unc.errors import InvalidInputError, OptionError
@@ -236,8 +238,17 @@ class Predictor:
             kw["prior_disp"], kw["prior_valid"] = prior[0], prior[1]
             if len(prior) > 2:
                 kw["prior_right"] = prior[2]
-        with torch.autocast("cuda", enabled=self.amp and self.device.type == "cuda"):
-            return api.forward(self.model, left_t, right_t, **kw)
+        # without gradients a cue-head hybrid returns its MoG-EL parameters at 1/2 resolution, and the moments
+        # are built from them in row chunks (_band_maps): no full-resolution 4K-channel map
+        half = hasattr(self.model, "half_mog") and not torch.is_grad_enabled()
+        if half:
+            self.model.half_mog = True
+        try:
+            with torch.autocast("cuda", enabled=self.amp and self.device.type == "cuda"):
+                return api.forward(self.model, left_t, right_t, **kw)
+        finally:
+            if half:
+                self.model.half_mog = False
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,
@@ -371,23 +382,38 @@ class Predictor:
         maps: dict[str, np.ndarray] = {"disparity": out["disp"][i].float().cpu().numpy()}
         if "occ" in out:
             maps["occlusion"] = out["occ"][i].float().cpu().numpy()
-        if self.K and "mog_raw" in out:
+        if self.K and "mog_half" in out:  # a cue-head hybrid: parameters at 1/2 resolution (HybridStereo.half_mog)
+            from stereo_unc.models.hybrid import interpolate_rows
+
+            half = out["mog_half"][i : i + 1].float()
+            h, w = maps["disparity"].shape
+            alpha_min = float(self.model.cfg.alpha_min)
+            maps.update(self._moment_maps(lambda r0, r1: interpolate_rows(half, (h, w), r0, r1), h, w, core, sums,
+                                          alpha_min))
+            if keep_params:
+                full = F.interpolate(half, size=(h, w), mode="bilinear", align_corners=False)
+                k = self.K
+                full[:, 2 * k : 3 * k] = mogel.alpha_floor_raw(full[:, 2 * k : 3 * k], alpha_min)
+                raw = torch.cat([out["disp"][i : i + 1, None].float(), full], 1)[0].permute(1, 2, 0)
+                maps["_raw"] = raw.cpu().numpy()
+        elif self.K and "mog_raw" in out:
             raw = out["mog_raw"][i].float()
-            maps.update(self._moment_maps(raw, core, sums))
+            nchw = raw.permute(2, 0, 1)[None, 1:]
+            maps.update(self._moment_maps(lambda r0, r1: nchw[..., r0:r1, :], raw.shape[0], raw.shape[1], core,
+                                          sums))
             if keep_params:
                 maps["_raw"] = raw.cpu().numpy()
         return maps
 
-    def _moment_maps(self, raw: torch.Tensor, core: tuple[int, int] | None,
-                     sums: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Aleatoric, epistemic and component maps of one image's raw output [H,W,1+4K], ``ROW_CHUNK`` rows at
-        a time (mogel.pixel_moments on the channel-first view: the model permutes its [N,1+4K,H,W] result, and
-        the component axis reduces far faster there than as a strided last axis; chunks keep the K-channel
-        temporaries small), and into ``sums`` the sums over the ``core`` rows that the summary needs."""
+    def _moment_maps(self, rows: Callable[[int, int], torch.Tensor], h: int, w: int, core: tuple[int, int] | None,
+                     sums: dict[str, np.ndarray], alpha_min: float = 1.0) -> dict[str, np.ndarray]:
+        """Aleatoric, epistemic and component maps of one image [H,W], ``ROW_CHUNK`` rows at a time, and into
+        ``sums`` the sums over the ``core`` rows that the summary needs. ``rows(r0, r1)``: the raw MoG-EL
+        parameters of those rows, channel first [1,4K,r1-r0,W] (mogel.pixel_moments: the component axis reduces
+        far faster there than as a strided last axis; chunks keep the K-channel temporaries small);
+        ``alpha_min``: the alpha floor still to apply (1 where the model applied it)."""
         from stereo_unc.models.hybrid import ROW_CHUNK
 
-        h, w = raw.shape[:2]
-        nchw = raw.permute(2, 0, 1)[None, 1:]
         ale = np.empty((h, w), np.float32)
         epi = np.empty((h, w), np.float32)
         comp = np.empty((h, w), np.int16)
@@ -396,7 +422,7 @@ class Predictor:
         ent = 0.0
         for r0 in range(0, h, ROW_CHUNK):
             r1 = min(h, r0 + ROW_CHUNK)
-            m = mogel.pixel_moments(nchw[..., r0:r1, :], self.K, self.calibration_scale,
+            m = mogel.pixel_moments(rows(r0, r1), self.K, self.calibration_scale, alpha_min=alpha_min,
                                     power=self.calibration_power)
             ale[r0:r1] = m.aleatoric[0].cpu().numpy()
             epi[r0:r1] = m.epistemic[0].cpu().numpy()

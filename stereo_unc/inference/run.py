@@ -80,6 +80,10 @@ def check_sizes(pairs: list[tuple[Path, Path]]) -> None:
             raise SizeMismatchError(f"{left} is {a[0]}x{a[1]} but {right} is {b[0]}x{b[1]}")
 
 
+#: bytes per pixel of a cue-head hybrid's untiled prediction, images and outputs included (estimate_memory)
+CUE_HYBRID_BYTES = 900
+
+
 def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int | None = None,
                     scale: float = 1.0) -> int:
     """Approximate peak memory (bytes) of ``predictor.predict`` on a ``width`` x ``height`` pair.
@@ -88,23 +92,24 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
     that an image that cannot fit is refused before any work instead of meeting the OOM killer:
 
     - every model: decoded images, the SGBM range pass and the outputs, ~``4 * 40`` bytes per pixel;
-    - hybrid: the full-resolution refinement input, census bits, the local cost and the U-Net features
+    - hybrid with a cue head (the shipped default): :data:`CUE_HYBRID_BYTES` per pixel in all, from the
+      measurement below (its MoG-EL parameters stay at 1/2 resolution and the moments are built from them in
+      row chunks, stereo_unc.inference.predictor), plus SGBM's path buffers (``16 * D`` per image column);
+    - other hybrids: the full-resolution refinement input, census bits, the local cost and the U-Net features
       (``4 * (40 + 8 * width)`` bytes per pixel), two full-resolution maps of the MoG-EL head (``4 * 2 *
-      (4K + 1)``: the moments are taken in row chunks, stereo_unc.inference.predictor), the cue maps of a cue
-      head (``4 * (12 + 2 * radius + 2)``), SGBM's path buffers (``16 * D`` per image column) and, for the
-      census / learned priors, the
+      (4K + 1)``), SGBM's path buffers and, for the census / learned priors, the
       1/4-resolution cost volume (``4 * 4 * agg_channels * D / 4 / 16`` per pixel); with ``unc_curve`` the
       half-resolution census bits (``4 * 16`` per pixel) and eight 16 MB row chunks of the cost curve;
     - STTR: full-resolution tokenizer features (``4 * 3 * up_dim``) and the epipolar attention,
       ``4 * 3 * nheads * (W / s)^2 * (H / s)``.
 
     Measured on CPU (``benchmarks/memory_growth.py``: peak ru_maxrss of one untiled predict in a fresh process,
-    torch 2.13, max_disp 256, 2964 px wide, 200 and 400 rows): the shipped cue-head default grows by 1.2 KB per
-    pixel (estimate 1.57),
-    the previous default (no cue head) by 1.31 KB (estimate 1.48), over ~470 MB for the interpreter, torch and
-    SGBM. Older measurements (max_disp 64): cv-census 285 MB at 512x256 (estimate 496); cv-learned at max_disp
-    128 218 MB (528). STTR's term is not measured. For bands, :func:`check_memory` adds the whole image's own
-    maps (``4 * 40`` bytes per pixel of the image) to each band's estimate.
+    torch 2.13, max_disp 256, 2964 px wide): the shipped cue-head default grows by 0.80 KB per pixel between 800
+    and 1600 rows (2112 / 3969 MB peak; 1.25 KB before its MoG-EL maps stayed at 1/2 resolution), over ~300 MB
+    for the interpreter and torch; the previous default (no cue head) by 1.31 KB between 200 and 400 rows
+    (estimate 1.48). Older measurements (max_disp 64): cv-census 285 MB at 512x256 (estimate 496); cv-learned at
+    max_disp 128 218 MB (528). STTR's term is not measured. For bands, :func:`check_memory` adds the whole image's own
+    maps (:data:`WHOLE_IMAGE_BYTES` per pixel of the image) to each band's estimate.
     """
     w = max(1, round(width * scale)) if scale != 1.0 else width
     h = max(1, round(height * scale)) if scale != 1.0 else height
@@ -119,9 +124,13 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
     if predictor.family == "hybrid":
         width_c = int(getattr(cfg, "width", 16))
         k = int(getattr(cfg, "K", 20))
-        total += 4 * (40 + 8 * width_c) * px + 4 * 2 * (4 * k + 1) * px + 16 * d * w
-        if getattr(cfg, "cue_head", False):  # the cue maps (stereo_unc.models.cues.cue_features)
-            total += 4 * (12 + 2 * int(getattr(cfg, "radius", 4)) + 2) * px
+        total += 16 * d * w
+        if getattr(cfg, "cue_head", False):
+            # measured as a whole (MoG-EL maps from the 1/2-resolution head in row chunks, census bits and
+            # refinement inputs freed once read): 0.80 KB per pixel in all, estimate 0.9
+            total += (CUE_HYBRID_BYTES - 4 * 40) * px
+        else:
+            total += 4 * (40 + 8 * width_c) * px + 4 * 2 * (4 * k + 1) * px
         if getattr(cfg, "prior", "sgbm") != "sgbm":
             total += 4 * 4 * int(getattr(cfg, "agg_channels", 16)) * (d / 4) * px / 16
         if getattr(cfg, "unc_curve", False):  # half-resolution census bits + the row chunks of the cost curve
@@ -188,6 +197,10 @@ def memory_limit(max_memory_gb: float | None = None, device: str = "cpu") -> tup
     return int(gb * 2**30), src
 
 
+#: bytes per pixel of the whole image alive beside every band of a tiled prediction: the decoded views and their
+#: tensors, the prior, the float64 blend accumulators and the outputs (measured 71: 2964x1988, default weights,
+#: bands of 656 + 2 x 192 rows, 3.18 GB peak against 2.76 GB for the band alone by benchmarks/memory_growth.py)
+WHOLE_IMAGE_BYTES = 96
 DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STEREO_UNC_MAX_MEMORY_GB is given
 
 
@@ -213,7 +226,7 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     if limit is None:
         return forced
 
-    whole = 4 * 40 * w * h * (opts.scale * opts.scale)  # the image's own maps, alive beside every band
+    whole = WHOLE_IMAGE_BYTES * w * h * (opts.scale * opts.scale)  # the image's own maps, beside every band
 
     def need(width: int, height: int) -> int:
         band = estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
@@ -239,7 +252,11 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
     if rows is None:
         raise ResourceError(f"{left_path} ({w}x{h}) does not fit in {_gb(limit)} ({src}) even in bands of 64 rows; "
                             "use --scale < 1 or raise --max-memory")
-    return None if rows >= h else TilePlan(rows, ov)
+    if rows >= h:
+        return None
+    from stereo_unc.inference.tiling import balanced_rows
+
+    return TilePlan(balanced_rows(h, rows), ov)
 
 
 def _gb(n: int) -> str:

@@ -46,6 +46,16 @@ def plan_bands(height: int, rows: int, overlap: int = DEFAULT_OVERLAP, multiple:
     return bands
 
 
+def balanced_rows(height: int, rows: int, multiple: int = 16) -> int:
+    """The core height, at most ``rows`` (rounded down to a ``multiple``), that covers ``height`` in as few bands
+    as ``rows`` does, with the bands as equal as the ``multiple`` allows (no thin last band that costs its full
+    overlap for a few rows)."""
+    rows = max(multiple, (rows // multiple) * multiple)
+    n = -(-height // rows)  # ceil
+    core = -(-height // n)
+    return min(rows, -(-core // multiple) * multiple)
+
+
 def _weights(b: Band, height: int, overlap: int) -> np.ndarray:
     y = np.arange(b.y0, b.y1, dtype=np.float64)
     w = np.ones_like(y)

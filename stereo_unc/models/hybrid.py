@@ -285,6 +285,10 @@ class HybridStereo(nn.Module):
                     if cfg.cue_head else None)
         self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
                      if cfg.head_full else None)
+        #: inference only (no gradients) with a cue head: return the MoG-EL parameters at the head's 1/2 resolution
+        #: as ``mog_half`` [N,4K,ceil(H/2),ceil(W/2)] (raw, alpha floor not applied) instead of ``mog_raw``; the
+        #: predictor sets it and upsamples row chunks (:func:`interpolate_rows`), never the whole 4K-channel map
+        self.half_mog = False
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), False)
@@ -328,11 +332,15 @@ class HybridStereo(nn.Module):
             if self.cfg.border_features:
                 parts.append(_border_inputs(d0.detach(), nb))
         x = torch.cat(parts, 1)
+        del parts, cost  # inference memory: from here on they live only inside x
+        nb = None
         mult = 2**self.cfg.levels
         ph, pw = (-h) % mult, (-w) % mult
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         res, mog, f0 = self.refine(x)
+        if self.head is None:
+            del f0
         assert res is not None
         res = res[..., :h, :w]
         delta = self.cfg.residual_scale * res
@@ -354,14 +362,20 @@ class HybridStereo(nn.Module):
                 extra = torch.cat([extra, cost_curve_features(gl, gr, g, max_disp, r)], 1)
             if ph or pw:
                 extra = F.pad(extra, (0, pw, 0, ph), mode="replicate")
+            del bits, bl, br, grey  # the census bits are not read after this (inference memory)
+            extra = torch.cat([x, extra], 1)
+            if self.head is None:
+                del x
             if self.cue is not None and not torch.is_grad_enabled():
                 # inference: the cue head reads only the branch's log variance; build it row chunk by row
                 # chunk from the 1/2-resolution head (same values, no full-size 4K-channel tensors)
-                half = self.unc(torch.cat([x, extra], 1), mog_full=False)[1]
+                half = self.unc(extra, mog_full=False)[1]
                 assert half is not None
-                mog = branch_log_variance(half, self.cfg.K, self.cfg.alpha_min, x.shape[-2:])
+                mog = branch_log_variance(half, self.cfg.K, self.cfg.alpha_min, extra.shape[-2:])
+                del half
             else:
-                mog = self.unc(torch.cat([x, extra], 1))[1]
+                mog = self.unc(extra)[1]
+            del extra
         assert mog is not None
         mog = mog[..., :h, :w]
         if self.head is not None:
@@ -370,6 +384,13 @@ class HybridStereo(nn.Module):
         raw = None
         if self.cue is not None:
             cue_half = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
+            if not torch.is_grad_enabled() and self.half_mog:
+                # inference (the predictor): the MoG-EL parameters stay at the head's 1/2 resolution; the
+                # predictor upsamples them row chunk by row chunk into the moments (interpolate_rows)
+                if self.cfg.cue_blend:
+                    wl = F.interpolate(cue_half[:, -1:], size=(h, w), mode="bilinear", align_corners=False)
+                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
+                return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_half": cue_half[:, : 4 * k]}
             if not torch.is_grad_enabled():
                 # inference: upsample [blend logit (or a spare channel), MoG-EL] as one map and write gamma into
                 # channel 0, so the full-resolution output is allocated once (no concatenation copy)
@@ -435,6 +456,24 @@ def upsample2_rows(t: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
     b = min(h, (r1 + 1) // 2 + 1)
     up = F.interpolate(t[..., a:b, :], size=(2 * (b - a), 2 * t.shape[-1]), mode="bilinear", align_corners=False)
     return up[..., r0 - 2 * a : r1 - 2 * a, :]
+
+
+def interpolate_rows(t: torch.Tensor, size: tuple[int, int], r0: int, r1: int) -> torch.Tensor:
+    """Rows ``r0:r1`` of ``F.interpolate(t, size, mode="bilinear", align_corners=False)`` for [N,C,h,w] ``t``
+    and any output ``size`` (H, W), computed from the input rows they read only: the width pass on those rows
+    (F.interpolate with the height unchanged, an exact copy along it), then the two-row blend with PyTorch's
+    source coordinates, ``max(0, (y + 1/2) h / H - 1/2)``. Equal to the whole upsampling to float rounding."""
+    h, hh = t.shape[-2], int(size[0])
+    ys = (np.arange(r0, r1, dtype=np.float32) + np.float32(0.5)) * np.float32(np.float32(h) / np.float32(hh))
+    src = np.maximum(ys - np.float32(0.5), np.float32(0.0))
+    i0 = np.floor(src).astype(np.int64)
+    lam = torch.from_numpy((src - i0).astype(np.float32)).to(t.device, t.dtype).view(-1, 1)
+    i1 = np.minimum(i0 + 1, h - 1)
+    a, b = int(i0[0]), int(i1[-1]) + 1
+    slab = F.interpolate(t[..., a:b, :], size=(b - a, int(size[1])), mode="bilinear", align_corners=False)
+    top = slab.index_select(-2, torch.from_numpy(i0 - a).to(t.device))
+    bottom = slab.index_select(-2, torch.from_numpy(i1 - a).to(t.device))
+    return top * (1.0 - lam) + bottom * lam
 
 
 def branch_log_variance(half: torch.Tensor, k: int, alpha_min: float, size: torch.Size | tuple[int, int],
