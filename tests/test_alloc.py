@@ -163,55 +163,29 @@ def test_prefault_size_from_the_png_header(tmp_path):
     assert prefault_bytes(str(big), "default", "cpu") == 0  # tiled: its bands reuse the heap anyway
 
 
-_TILED = _MALLINFO + r"""
-import json
-from stereo_unc.cli import app
+def test_tiled_plan_allows_for_the_kept_heap(monkeypatch, tmp_path):
+    """With freed blocks kept in the heap (the CLI), a band's estimate is raised by KEPT_HEAP_SLACK."""
+    import cv2
 
-def mapped(n):
-    return mapped_bytes(n) >= n
-
-with app.mapped_large_blocks():
-    untuned = mapped(64 << 20)  # nothing tuned yet: glibc's own behaviour anyway
-app.tune_malloc()
-kept = mapped(64 << 20)
-with app.mapped_large_blocks():
-    inside = mapped(128 << 20)  # larger than anything free in the heap: mapped, as glibc does by default
-after = mapped(256 << 20)  # tuned again: from the heap
-print(json.dumps({"untuned": untuned, "kept": kept, "inside": inside, "after": after,
-                  "tuning": app.MALLOC_TUNING}))
-"""
-
-
-@needs_glibc
-def test_tiled_images_get_glibcs_own_large_blocks_back_and_then_the_tuning():
-    r = subprocess.run([sys.executable, "-c", _TILED], capture_output=True, text=True, timeout=120,
-                       env={k: v for k, v in os.environ.items() if k != "STEREO_UNC_MALLOC"})
-    assert r.returncode == 0, r.stderr
-    got = json.loads(r.stdout.strip().splitlines()[-1])
-    assert got["untuned"] and not got["kept"] and got["inside"] and not got["after"], got
-
-
-def test_tiled_prediction_runs_inside_mapped_large_blocks(monkeypatch):
     from stereo_unc.cli import app
     from stereo_unc.inference import run
-    from stereo_unc.inference.tiling import TilePlan
+    from stereo_unc.inference.predictor import Predictor
 
-    entered = []
-
-    class Spy:
-        def __enter__(self):
-            entered.append(1)
-
-        def __exit__(self, *exc):
-            return False
-
-    monkeypatch.setattr(app, "mapped_large_blocks", Spy)
-    with run._allocator_for(None):
-        pass
-    assert entered == []
-    with run._allocator_for(TilePlan(64, 48)):
-        pass
-    assert entered == [1]
+    img = tmp_path / "l.png"
+    cv2.imwrite(str(img), np.zeros((1000, 100, 3), np.uint8))
+    p = Predictor("sgbm")
+    p.model = object()  # only its overlap and the estimate below are read
+    monkeypatch.setattr(Predictor, "tile_overlap", property(lambda self: 48))
+    monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)
+    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + run.WHOLE_IMAGE_BYTES * 100 * 1000)
+                              / 2**30)
+    monkeypatch.setattr(app, "MALLOC_TUNING", {})
+    plain = run.check_memory(p, img, opts)
+    monkeypatch.setattr(app, "MALLOC_TUNING", {"M_TRIM_THRESHOLD": -1})
+    kept = run.check_memory(p, img, opts)
+    assert plain is not None and kept is not None
+    assert (plain.rows + 96) * 100 * 1000 <= 100 * 400 * 1000
+    assert (kept.rows + 96) * 100 * 1000 * run.KEPT_HEAP_SLACK <= 100 * 400 * 1000 and kept.rows < plain.rows
 
 
 @pytest.mark.parametrize("chunk", [1 << 10, 1 << 14, 1 << 30])

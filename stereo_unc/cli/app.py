@@ -10,10 +10,9 @@ anything else, :func:`tune_malloc` sets glibc's allocator up for large tensors.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import typer
 
@@ -40,8 +39,9 @@ _DEBUG = {"on": False}
 MALLOC_ENV = "STEREO_UNC_MALLOC"
 #: Allocations below this many bytes come from the heap, not from their own mmap (glibc ``M_MMAP_THRESHOLD``).
 MMAP_THRESHOLD = 1 << 30
-#: Free memory at the top of the heap is returned to the kernel only above this (glibc ``M_TRIM_THRESHOLD``).
-TRIM_THRESHOLD = 1 << 30
+#: Free memory at the top of the heap is returned to the kernel only above this (glibc ``M_TRIM_THRESHOLD``);
+#: -1: never (mallopt(3): "disables trimming completely"), so the next image's (or band's) tensors reuse it.
+TRIM_THRESHOLD = -1
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameter numbers (malloc.h)
 #: What :func:`tune_malloc` set in this process: {"M_MMAP_THRESHOLD": bytes, "M_TRIM_THRESHOLD": bytes}.
 MALLOC_TUNING: dict[str, int] = {}
@@ -55,12 +55,13 @@ def tune_malloc() -> dict[str, int]:
     ``M_TRIM_THRESHOLD``. PyTorch on CPU allocates and frees tensors of tens to hundreds of MB in every layer, so
     every one of them was fresh memory: a page fault and a kernel page-zeroing per 4 KB page (1.2 million faults
     for one 741x497 prediction, 62 million and more system than user time at 2964x1988). Both thresholds are
-    set to :data:`MMAP_THRESHOLD` / :data:`TRIM_THRESHOLD` (1 GB) with ``mallopt``, so freed tensors are reused
-    from the heap. The price is peak memory: holes between live blocks do not always fit the next tensor, so
-    the heap ends up larger than the most memory in use at once (measured +40 % for one 741x497 prediction).
-    Tiled images, whose bands fill the memory budget, run with glibc's own behaviour
-    (:func:`mapped_large_blocks`). ``mallopt`` acts on the running process (the ``MALLOC_*_``
-    environment variables are read only at process start). A threshold the user set
+    set with ``mallopt`` (:data:`MMAP_THRESHOLD` 1 GB; :data:`TRIM_THRESHOLD` never), so freed tensors are
+    reused from the heap, also from one band of a tiled image to the next (2964x1988 with the default, 3 bands:
+    0.88 M minor faults and 10 % system time against 10.8 M and 44 % with glibc's behaviour). The price is peak
+    memory: holes between live blocks do not always fit the next tensor, so the heap ends up larger than the most
+    memory in use at once (measured +40 % for one 741x497 prediction, +12 % for the bands above), which the
+    memory plan of tiled images allows for (stereo_unc.inference.run.KEPT_HEAP_SLACK). ``mallopt`` acts on the
+    running process (the ``MALLOC_*_`` environment variables are read only at process start). A threshold the user set
     (``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``) is left alone, and
     ``STEREO_UNC_MALLOC=default`` turns this off. The Python API does not call it (it would change the
     allocator of the caller's process); call it first thing to get the same behaviour.
@@ -103,10 +104,6 @@ def _root(
     _DEBUG["on"] = debug
 
 
-#: While a tiled image runs (:func:`mapped_large_blocks`): glibc's own largest dynamic mmap threshold, and
-#: twice it as the trim threshold (glibc's own rule)
-TILED_MMAP_THRESHOLD = 32 << 20
-TILED_TRIM_THRESHOLD = 64 << 20
 
 
 def _mallopt(param: int, value: int) -> bool:
@@ -120,26 +117,6 @@ def _mallopt(param: int, value: int) -> bool:
     return fn(param, value) == 1
 
 
-@contextlib.contextmanager
-def mapped_large_blocks() -> Iterator[None]:
-    """Within this block, undo :func:`tune_malloc`: the heap kept so far is given back (``malloc_trim``), new
-    blocks above 32 MB are mapped and unmapped again and the heap top is trimmed above 64 MB (glibc's own
-    behaviour); the tuned values come back afterwards. A no-op when :func:`tune_malloc` set nothing. Used while
-    a tiled image runs (stereo_unc.inference.run._allocator_for)."""
-    tuned = dict(MALLOC_TUNING)
-    params = {"M_MMAP_THRESHOLD": (_M_MMAP_THRESHOLD, TILED_MMAP_THRESHOLD),
-              "M_TRIM_THRESHOLD": (_M_TRIM_THRESHOLD, TILED_TRIM_THRESHOLD)}
-    for name in tuned:
-        _mallopt(params[name][0], params[name][1])
-    if tuned:
-        import ctypes
-
-        ctypes.CDLL(None).malloc_trim(0)
-    try:
-        yield
-    finally:
-        for name, value in tuned.items():
-            _mallopt(params[name][0], value)
 
 
 def prefault_heap(nbytes: int) -> Callable[[], None]:
@@ -155,8 +132,8 @@ def prefault_heap(nbytes: int) -> Callable[[], None]:
     def nothing() -> None:
         return None
 
-    if nbytes <= 0 or MALLOC_TUNING.get("M_MMAP_THRESHOLD", 0) <= nbytes or \
-            MALLOC_TUNING.get("M_TRIM_THRESHOLD", 0) <= nbytes:
+    trim = MALLOC_TUNING.get("M_TRIM_THRESHOLD", 0)  # -1: never trimmed
+    if nbytes <= 0 or MALLOC_TUNING.get("M_MMAP_THRESHOLD", 0) <= nbytes or 0 <= trim <= nbytes:
         return nothing
     import ctypes
     import threading

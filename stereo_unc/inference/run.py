@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import glob
 import os
@@ -201,7 +200,18 @@ def memory_limit(max_memory_gb: float | None = None, device: str = "cpu") -> tup
 #: tensors, the prior, the float64 blend accumulators and the outputs (measured 71: 2964x1988, default weights,
 #: bands of 656 + 2 x 192 rows, 3.18 GB peak against 2.76 GB for the band alone by benchmarks/memory_growth.py)
 WHOLE_IMAGE_BYTES = 96
+#: a band's estimate times this while freed blocks stay in the heap (stereo_unc.cli.app.tune_malloc): the bands
+#: then run on a heap whose holes do not always fit the next tensor (measured 3.88 GB peak for bands estimated at
+#: 3.46 GB: 2964x1988, default weights, 3 bands of 672 + 2 x 192 rows)
+KEPT_HEAP_SLACK = 1.15
 DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STEREO_UNC_MAX_MEMORY_GB is given
+
+
+def kept_heap() -> bool:
+    """Whether this process keeps freed blocks in the heap (the CLI's stereo_unc.cli.app.tune_malloc)."""
+    from stereo_unc.cli.app import MALLOC_TUNING
+
+    return bool(MALLOC_TUNING)
 
 
 def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) -> TilePlan | None:
@@ -227,10 +237,11 @@ def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) ->
         return forced
 
     whole = WHOLE_IMAGE_BYTES * w * h * (opts.scale * opts.scale)  # the image's own maps, beside every band
+    slack = KEPT_HEAP_SLACK if kept_heap() else 1.0
 
     def need(width: int, height: int) -> int:
         band = estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
-        return band if height >= h else int(band + whole)
+        return band if height >= h else int(band * slack + whole)
 
     if opts.tile:
         if need(w, min(h, opts.tile + 2 * ov)) > limit:
@@ -332,10 +343,8 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     read seconds) already computed by a batch."""
     if done is None:
         left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
-        with _allocator_for(tile):
-            pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
-                                     tile_rows=tile.rows if tile else None,
-                                     tile_overlap=tile.overlap if tile else None)
+        pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
+                                 tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)
@@ -385,21 +394,6 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     rec["status"] = "ok"
     return rec
 
-
-def _allocator_for(tile: TilePlan | None) -> contextlib.AbstractContextManager[object]:
-    """glibc's own large-block behaviour while a tiled image runs (stereo_unc.cli.app.mapped_large_blocks).
-
-    The CLI keeps freed blocks in the heap (tune_malloc): no page faults, but the heap's holes do not fit later
-    tensors exactly. Untiled, that costs some memory within a budget the whole image fits in with room to spare;
-    tiled, the plan fills the budget with each band, and the kept heap went over it: 2964x1988 with the default
-    and 4 GB, 5.6 GB peak against 4.1 GB with glibc's behaviour (for 16 M instead of 79 M minor faults, even
-    giving the free pages back after every band). The budget is the point of tiling, so there the large tensors
-    are mapped and unmapped as glibc does by default."""
-    if tile is None:
-        return contextlib.nullcontext()
-    from stereo_unc.cli.app import mapped_large_blocks
-
-    return mapped_large_blocks()
 
 
 def _range(a: np.ndarray) -> list[float] | None:
