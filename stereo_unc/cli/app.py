@@ -56,11 +56,12 @@ def tune_malloc() -> dict[str, int]:
     every one of them was fresh memory: a page fault and a kernel page-zeroing per 4 KB page (1.2 million faults
     for one 741x497 prediction, 62 million and more system than user time at 2964x1988). Both thresholds are
     set with ``mallopt`` (:data:`MMAP_THRESHOLD` 1 GB; :data:`TRIM_THRESHOLD` never), so freed tensors are
-    reused from the heap, also from one band of a tiled image to the next (2964x1988 with the default, 3 bands:
-    0.88 M minor faults and 10 % system time against 10.8 M and 44 % with glibc's behaviour). The price is peak
-    memory: holes between live blocks do not always fit the next tensor, so the heap ends up larger than the most
-    memory in use at once (measured +40 % for one 741x497 prediction, +12 % for the bands above), which the
-    memory plan of tiled images allows for (stereo_unc.inference.run.KEPT_HEAP_SLACK). ``mallopt`` acts on the
+    reused from the heap, also from one band of a tiled image to the next (2964x1988 with the default, 4 bands, 2
+    threads: 0.87 M minor faults and system time 5 % of user time, against 14.4 M and 37 % for the previous code,
+    which mapped each band's large blocks afresh, in the same benchmarks/predict_fullres.py run). The price is
+    peak memory: holes between live blocks do not always fit the next tensor, so the heap ends up larger than the
+    most memory in use at once (measured +40 % for one 741x497 prediction), which the memory plan of tiled images
+    allows for (stereo_unc.inference.run.KEPT_HEAP_SLACK). ``mallopt`` acts on the
     running process (the ``MALLOC_*_`` environment variables are read only at process start). A threshold the user set
     (``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``) is left alone, and
     ``STEREO_UNC_MALLOC=default`` turns this off. The Python API does not call it (it would change the

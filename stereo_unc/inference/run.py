@@ -201,9 +201,10 @@ def memory_limit(max_memory_gb: float | None = None, device: str = "cpu") -> tup
 #: bands of 656 + 2 x 192 rows, 3.18 GB peak against 2.76 GB for the band alone by benchmarks/memory_growth.py)
 WHOLE_IMAGE_BYTES = 96
 #: a band's estimate times this while freed blocks stay in the heap (stereo_unc.cli.app.tune_malloc): the bands
-#: then run on a heap whose holes do not always fit the next tensor (measured 3.88 GB peak for bands estimated at
-#: 3.46 GB: 2964x1988, default weights, 3 bands of 672 + 2 x 192 rows)
-KEPT_HEAP_SLACK = 1.15
+#: then run on a heap whose holes do not always fit the next tensor. Measured at 2964x1988 with the default and
+#: 2 threads (benchmarks/predict_fullres.py): with 1.15, 3 bands of 672 rows (estimated 3.46 GB) peaked at 4.15 GB;
+#: with 1.3, 4 bands of 512 rows peak at 3.59-3.95 GB (5 runs)
+KEPT_HEAP_SLACK = 1.3
 DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STEREO_UNC_MAX_MEMORY_GB is given
 
 
