@@ -126,7 +126,7 @@ class GroupCalibration:
 
 
 def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray,
-                    powers: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3),
+                    powers: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5),
                     levels: tuple[float, ...] = LEVELS, lo: float = 0.25, hi: float = 4.0,
                     steps: int = 57) -> GroupCalibration:
     """Fit ``(scale, power)`` so that every group's coverage at every level is as close to nominal as possible:
