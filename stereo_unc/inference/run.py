@@ -203,7 +203,7 @@ WHOLE_IMAGE_BYTES = 96
 #: a band's estimate times this while freed blocks stay in the heap (stereo_unc.cli.app.tune_malloc): the bands
 #: then run on a heap whose holes do not always fit the next tensor. Measured at 2964x1988 with the default and
 #: 2 threads (benchmarks/predict_fullres.py): with 1.15, 3 bands of 672 rows (estimated 3.46 GB) peaked at 4.15 GB;
-#: with 1.3, 4 bands of 512 rows peak at 3.59-3.95 GB (5 runs)
+#: with 1.3, 4 bands of 512 rows peak at 3.59-3.76 GB (4 runs; GB = 2^30 bytes here)
 KEPT_HEAP_SLACK = 1.3
 DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STEREO_UNC_MAX_MEMORY_GB is given
 
