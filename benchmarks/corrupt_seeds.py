@@ -10,23 +10,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ("000040_10:dark:4", "000040_10:dark:5", "000016_10:dark:5", "Baby3:dark:3", "Baby3:noise:5")
 
 
-def _epe(pred: object, gt: np.ndarray) -> float:
-    """EPE as benchmarks/realdev_eval.py scores it (devkit-filled, finite GT)."""
-    from stereo_unc.evaluation.evaluate import metric_disparity
-    from stereo_unc.evaluation.metrics import kitti_fill
-
-    est = kitti_fill(metric_disparity(pred))
-    ok = np.isfinite(gt) & np.isfinite(est)
-    return float(np.abs(est[ok] - gt[ok]).mean())
-
-
 def main() -> None:
+    from realdev_eval import epe
+
     from stereo_unc.evaluation.corrupt import parse_corruptions
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.realdev import split
@@ -47,7 +37,7 @@ def main() -> None:
         ratios = []
         for seed in ("", "#1", "#2", "#3"):
             lc, rc = corr.apply(left, right, f"{s.kind}/{name}{seed}")
-            ratios.append(_epe(model.predict(lc, rc, max_disp=md), gt) / _epe(sgbm.predict(lc, rc, max_disp=md), gt))
+            ratios.append(epe(model.predict(lc, rc, max_disp=md), gt) / epe(sgbm.predict(lc, rc, max_disp=md), gt))
         print(f"{name} {spec}: benchmark draw {ratios[0]:.2f}, other draws "
               + " / ".join(f"{r:.2f}" for r in ratios[1:]), flush=True)
 

@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CORRUPTIONS = "dark:1,dark:3,dark:4,dark:5,noise:3,noise:5"
 
 
-def collect(root: str, shard: str, out: str) -> None:
+def collect(root: str, shard: str, out: str, overwrite: bool = False) -> None:
     import cv2
     import torch
 
@@ -41,8 +41,12 @@ def collect(root: str, shard: str, out: str) -> None:
 
     torch.set_num_threads(1)
     i, n = (int(x) for x in shard.split("/"))
+    target = Path(out)
+    if target.exists() and not overwrite:
+        raise SystemExit(f"{out} exists: pass --overwrite to replace it")
+    part = target.with_name(f".{target.name}.part")  # renamed into place once every row is written
     model, comparator = Predictor("default", threads=1), Predictor("sgbm", threads=1)
-    with open(out, "w") as f:
+    with open(part, "w") as f:
         for s in split(root)["train"][i::n]:
             left, right, gt = s.load()
             md = 192 if s.kind == "kitti" else None
@@ -73,6 +77,7 @@ def collect(root: str, shard: str, out: str) -> None:
                        "logvar": float(np.log(pred.aleatoric + pred.epistemic).mean())}
                 f.write(json.dumps(rec) + "\n")
                 f.flush()
+    part.replace(target)
 
 
 def analyse(files: list[str]) -> None:
@@ -109,11 +114,12 @@ def main() -> None:
     c.add_argument("--root", default=str(ROOT.parent / "shared" / "data" / "real-dev"))
     c.add_argument("--shard", default="0/1")
     c.add_argument("--out", required=True)
+    c.add_argument("--overwrite", action="store_true")
     a_ = sub.add_parser("analyse")
     a_.add_argument("files", nargs="+")
     a = ap.parse_args()
     if a.cmd == "collect":
-        collect(a.root, a.shard, a.out)
+        collect(a.root, a.shard, a.out, a.overwrite)
     else:
         analyse(a.files)
 

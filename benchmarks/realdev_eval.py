@@ -43,14 +43,25 @@ def fixtures() -> list[tuple[str, str, Any]]:
     return out
 
 
-def score_one(pred: Any, gt: np.ndarray) -> dict[str, Any]:
-    disp = metric_disparity(pred)
+def abs_errors(disp: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """|error| at every finite GT pixel of a metric disparity (stereo_unc.evaluation.evaluate.metric_disparity),
+    devkit-filled, float64: how this benchmark, corrupt_seeds.py and unseen_conditions.py score a prediction."""
     from stereo_unc.evaluation.metrics import kitti_fill
 
     est = kitti_fill(disp)
     ok = np.isfinite(gt) & np.isfinite(est)
-    err = np.abs(est[ok].astype(np.float64) - gt[ok])
-    rec: dict[str, Any] = {"epe": float(err.mean()), "bad3": float(100 * (err > 3).mean()), "pixels": int(ok.sum())}
+    return np.abs(est[ok].astype(np.float64) - gt[ok])
+
+
+def epe(pred: Any, gt: np.ndarray) -> float:
+    """Mean of :func:`abs_errors` of a prediction."""
+    return float(abs_errors(metric_disparity(pred), gt).mean())
+
+
+def score_one(pred: Any, gt: np.ndarray) -> dict[str, Any]:
+    disp = metric_disparity(pred)
+    err = abs_errors(disp, gt)
+    rec: dict[str, Any] = {"epe": float(err.mean()), "bad3": float(100 * (err > 3).mean()), "pixels": int(err.size)}
     if pred.aleatoric is not None:
         u = uncertainty_for_image(disp, gt, pred.aleatoric, pred.epistemic, pred.params, curves=False)
         rec["spearman"] = u["total"]["spearman"]

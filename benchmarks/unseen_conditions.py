@@ -24,16 +24,6 @@ CASES = ("grey", "tunnel:0.02", "tunnel:0.01")
 READ_NOISE = 0.01
 
 
-def _epe(pred: object, gt: np.ndarray) -> float:
-    """EPE as benchmarks/realdev_eval.py scores it (devkit-filled, finite GT)."""
-    from stereo_unc.evaluation.evaluate import metric_disparity
-    from stereo_unc.evaluation.metrics import kitti_fill
-
-    est = kitti_fill(metric_disparity(pred))
-    ok = np.isfinite(gt) & np.isfinite(est)
-    return float(np.abs(est[ok] - gt[ok]).mean())
-
-
 def grey(img: np.ndarray) -> np.ndarray:
     """An RGB uint8 image as grey in three equal channels."""
     return np.repeat(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=2)
@@ -47,6 +37,8 @@ def tunnel(img: np.ndarray, gain: float, name: str, view: str) -> np.ndarray:
 
 
 def main() -> None:
+    from realdev_eval import epe
+
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.realdev import split
 
@@ -70,8 +62,8 @@ def main() -> None:
             else:
                 g = float(arg)
                 left, right, md = tunnel(left, g, s.name, "left"), tunnel(right, g, s.name, "right"), None
-            e_m = _epe(model.predict(left, right, max_disp=md), gt)
-            e_s = _epe(sgbm.predict(left, right, max_disp=md), gt)
+            e_m = epe(model.predict(left, right, max_disp=md), gt)
+            e_s = epe(sgbm.predict(left, right, max_disp=md), gt)
             ratios.append(e_m / e_s)
             print(f"{case:12s} {s.kind:10s} {s.name:10s} default {e_m:6.3f}  sgbm {e_s:6.3f}  ratio {ratios[-1]:.2f}",
                   flush=True)

@@ -105,8 +105,6 @@ def _root(
     _DEBUG["on"] = debug
 
 
-
-
 def _mallopt(param: int, value: int) -> bool:
     import ctypes
 
@@ -116,8 +114,6 @@ def _mallopt(param: int, value: int) -> bool:
         return False
     fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
     return fn(param, value) == 1
-
-
 
 
 def prefault_heap(nbytes: int) -> Callable[[], None]:

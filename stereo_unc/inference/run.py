@@ -396,7 +396,6 @@ def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: s
     return rec
 
 
-
 def _range(a: np.ndarray) -> list[float] | None:
     """[min, max] of the finite values (None when there are none); no copy when all are finite."""
     finite = np.isfinite(a)

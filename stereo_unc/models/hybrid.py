@@ -447,15 +447,9 @@ def _log_variance(mog: torch.Tensor, k: int, alpha_min: float) -> torch.Tensor:
 
 
 def upsample2_rows(t: torch.Tensor, r0: int, r1: int) -> torch.Tensor:
-    """Rows ``r0:r1`` of ``F.interpolate(t, scale 2, bilinear, align_corners=False)`` for [N,C,h,w] ``t``,
-    computed from the input rows they read (one more on each side) only: the values of the whole upsampling
-    to float rounding (output row y reads input rows floor((y + 1/2) / 2 - 1/2) and the next one, and an exact
-    factor 2 keeps those coordinates when a slab is upsampled on its own)."""
-    h = t.shape[-2]
-    a = max(0, r0 // 2 - 1)
-    b = min(h, (r1 + 1) // 2 + 1)
-    up = F.interpolate(t[..., a:b, :], size=(2 * (b - a), 2 * t.shape[-1]), mode="bilinear", align_corners=False)
-    return up[..., r0 - 2 * a : r1 - 2 * a, :]
+    """Rows ``r0:r1`` of ``F.interpolate(t, scale 2, bilinear, align_corners=False)`` for [N,C,h,w] ``t``
+    (:func:`interpolate_rows` at twice the size)."""
+    return interpolate_rows(t, (2 * t.shape[-2], 2 * t.shape[-1]), r0, r1)
 
 
 def interpolate_rows(t: torch.Tensor, size: tuple[int, int], r0: int, r1: int) -> torch.Tensor:
