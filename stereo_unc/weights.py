@@ -27,13 +27,15 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import tomllib
-import torch
-from torch import nn
 
 from stereo_unc.errors import WeightsError
+
+if TYPE_CHECKING:  # torch is imported where weights are loaded: the records are read without it
+    import torch
+    from torch import nn
 
 _PACKAGE = Path(__file__).resolve().parent
 # the repository root when running from a checkout (editable install); None when installed from the wheel
@@ -237,6 +239,8 @@ class LoadedWeights:
 
 
 def _build_from_ours(obj: dict[str, Any], where: str) -> nn.Module:
+    import torch
+
     from stereo_unc.models.registry import create_model
 
     for key in ("model_name", "state_dict"):
@@ -419,6 +423,8 @@ def load_state_into(model: nn.Module, spec: str, skip: Sequence[str] = (), copy:
     A conv weight that differs only by having more input channels in ``model`` (new inputs appended last, e.g.
     ``fill_features``) is widened: the old channels are copied and the new ones start at zero, so the widened
     model computes exactly what the source did until training moves the new weights."""
+    import torch
+
     src = load_weights(spec).model
     if src is None:
         raise WeightsError(f"{spec}: classical weights have no parameters to initialise from")

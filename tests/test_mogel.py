@@ -377,6 +377,18 @@ def test_pixel_moments_equal_moments_of_rescaled_activation(alpha_min: float) ->
         M.pixel_moments(mog, K, scale=0.0)
 
 
+def test_pixel_moments_component_is_the_first_of_tied_maxima() -> None:
+    """component (max(1).indices) picks argmax's index, ties included: equal logits give equal responsibilities."""
+    K = 4  # noqa: N806
+    mog = torch.zeros(1, 4 * K, 3, 5)
+    mog[0, :K, 0] = torch.tensor([0.0, 2.0, 2.0, 1.0])[:, None]  # tie between components 1 and 2
+    mog[0, :K, 1] = 0.5  # all four equal
+    mog[0, 3, 2] = 1.0  # the last one
+    got = M.pixel_moments(mog, K).component[0]
+    assert got[0].tolist() == [1] * 5 and got[1].tolist() == [0] * 5 and got[2].tolist() == [3] * 5
+    assert torch.equal(got, M.pixel_moments(mog, K).log_p.argmax(1)[0])
+
+
 def test_moments_without_mask_equals_all_true_mask() -> None:
     g = torch.Generator().manual_seed(4)
     params = M.activate(torch.randn(6, 5, 1 + 4 * 3, generator=g), 3)

@@ -183,6 +183,34 @@ FAST_EXIT_ENV = "STEREO_UNC_FAST_EXIT"
 FAST_EXIT_COMMANDS = ("predict",)
 
 
+#: Commands whose start-up runs with the cyclic garbage collector paused (:func:`quiet_gc`).
+QUIET_GC_COMMANDS = ("predict",)
+
+
+def quiet_gc() -> None:
+    """Pause the cyclic garbage collector while a command imports torch and loads its weights.
+
+    ``import torch`` creates about a million Python objects; the collections that their allocation triggers
+    (two full ones and hundreds of young ones, each walking every live object) cost 0.1-0.4 s of a 3 s cold
+    ``predict``, and one more full collection, 0.1 s, hit whichever import came next. :func:`settle_gc` then
+    freezes what exists (``gc.freeze``: later collections skip those long-lived objects, and the little cyclic
+    garbage that imports leave stays with them) and turns the collector back on, so a long folder run collects
+    as usual. Only the console script does this (:func:`main` with ``argv`` None)."""
+    import gc
+
+    gc.disable()
+
+
+def settle_gc() -> None:
+    """End :func:`quiet_gc`: move every object alive now to the permanent generation and re-enable the collector
+    (idempotent; a no-op when the collector is already on)."""
+    import gc
+
+    if not gc.isenabled():
+        gc.freeze()
+        gc.enable()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point: run the app, turn user errors into one line and an exit code.
 
@@ -192,6 +220,8 @@ def main(argv: list[str] | None = None) -> None:
     fsynced and renamed by then. ``STEREO_UNC_FAST_EXIT=0`` turns this off; in-process calls never exit."""
     args = sys.argv[1:] if argv is None else argv
     first = next((a for a in args if not a.startswith("-")), None)
+    if argv is None and first in QUIET_GC_COMMANDS:
+        quiet_gc()
     if argv is not None or first not in FAST_EXIT_COMMANDS or os.environ.get(FAST_EXIT_ENV, "1").strip() == "0":
         _main(args)
         return

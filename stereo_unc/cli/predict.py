@@ -49,10 +49,14 @@ def predict(
     """Predict disparity, aleatoric / epistemic uncertainty and the component map; write raw and coloured files."""
     t_cmd = time.perf_counter()
     startup = process_age()
-    from stereo_unc.cli.app import prefault_heap
+    from stereo_unc.cli.app import prefault_heap, settle_gc
 
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
     heap_ready = prefault_heap(prefault_bytes(left, weights, device))
+    if pairs is None:  # the first pair's SGBM work on the idle core too (stereo_unc.inference.early)
+        from stereo_unc.inference.early import start as start_early
+
+        start_early(left, right, weights, max_disp, scale)
     try:
         from stereo_unc.errors import StereoUncError
         from stereo_unc.inference import pairs as P
@@ -84,6 +88,7 @@ def predict(
         t = time.perf_counter()
         predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
         process["load"] = time.perf_counter() - t
+        settle_gc()  # imports and weights done (stereo_unc.cli.app.quiet_gc)
         heap_ready()  # before any pair is decoded: the first tensors reuse the paged-in heap
         show = sys.stderr.isatty() and json_path != "-"
         records = []
@@ -119,6 +124,10 @@ def predict(
             err.exit_code = int(first.get("exit_code", 1))
             raise err
     finally:
+        from stereo_unc.inference import ahead
+
+        ahead.clear()  # whatever the early start filed and no pair took
+        settle_gc()
         heap_ready()  # idempotent: also when the command fails before its first pair
 
 

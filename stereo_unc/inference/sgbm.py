@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from stereo_unc.evaluation.metrics import kitti_fill
+from stereo_unc.inference import ahead
 
 BLOCK_SIZE = 3
 
@@ -37,8 +38,21 @@ def num_disparities(max_disp: int) -> int:
 
 
 def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: bool = False) -> SGBMResult:
-    """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32)."""
+    """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32).
+
+    A result computed ahead for the same pair and settings (stereo_unc.inference.ahead) is taken instead."""
     nd = num_disparities(max_disp)
+    early = ahead.recall("sgbm", (left, right), nd, bool(pad_left))
+    return early if early is not None else _sgbm(left, right, nd, pad_left)
+
+
+def sgbm_ahead(left: np.ndarray, right: np.ndarray, max_disp: int, pad_left: bool = False) -> SGBMResult | None:
+    """:func:`sgbm` computed now and filed for a later call with the same arguments (stereo_unc.inference.ahead)."""
+    nd = num_disparities(max_disp)
+    return ahead.compute(ahead.key("sgbm", (left, right), nd, bool(pad_left)), lambda: _sgbm(left, right, nd, pad_left))
+
+
+def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool) -> SGBMResult:
     if pad_left:
         pad = (0, 0, nd, 0)
         lp = cv2.copyMakeBorder(left, *pad, cv2.BORDER_CONSTANT, value=0)
@@ -70,3 +84,25 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
     raw16 = matcher.compute(lb, rb)
     d = raw16.astype(np.float32) / 16.0
     return np.where((raw16 >= 0) & (d > 0), d, np.nan).astype(np.float32)
+
+
+def right_disparity(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.ndarray:
+    """SGBM disparity of the RIGHT view (float32 [H,W], NaN where SGBM gives none): the comparator's settings
+    run on the mirrored pair (``right`` mirrored as the reference, ``left`` mirrored as the target), mirrored
+    back. ``right[y, x]`` then matches ``left[y, x + d_R(x)]``. Taken from stereo_unc.inference.ahead when it
+    was computed ahead for this pair."""
+    nd = num_disparities(max_disp)
+    early = ahead.recall("sgbm_right", (left, right), nd)
+    return early if early is not None else _right_disparity(left, right, nd)
+
+
+def right_disparity_ahead(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.ndarray | None:
+    """:func:`right_disparity` computed now and filed for a later call with the same arguments."""
+    nd = num_disparities(max_disp)
+    return ahead.compute(ahead.key("sgbm_right", (left, right), nd), lambda: _right_disparity(left, right, nd))
+
+
+def _right_disparity(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
+    lm = np.ascontiguousarray(right[:, ::-1])
+    rm = np.ascontiguousarray(left[:, ::-1])
+    return np.ascontiguousarray(sgbm_raw(lm, rm, nd)[:, ::-1])

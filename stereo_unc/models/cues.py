@@ -25,21 +25,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stereo_unc.inference.sgbm import right_disparity  # noqa: F401  (re-exported: its old home)
+from stereo_unc.models.layout import channels_last
+
 #: LR difference given to pixels whose match has no right-view value (SGBM hole, outside the view)
 LR_MISSING = 64.0
 #: cue channels :func:`cue_features` returns (without the census-cost window, whose size depends on the model)
 N_BASE_CUES = 12
-
-
-def right_disparity(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.ndarray:
-    """SGBM disparity of the RIGHT view (float32 [H,W], NaN where SGBM gives none): the comparator's settings
-    run on the mirrored pair (``right`` mirrored as the reference, ``left`` mirrored as the target), mirrored
-    back. ``right[y, x]`` then matches ``left[y, x + d_R(x)]``."""
-    from stereo_unc.inference.sgbm import num_disparities, sgbm_raw
-
-    lm = np.ascontiguousarray(right[:, ::-1])
-    rm = np.ascontiguousarray(left[:, ::-1])
-    return np.ascontiguousarray(sgbm_raw(lm, rm, num_disparities(max_disp))[:, ::-1])
 
 
 def lr_difference(d_left: np.ndarray, d_right: np.ndarray) -> np.ndarray:
@@ -177,12 +169,17 @@ class CueHead(nn.Module):
 
     def half(self, cues: torch.Tensor) -> torch.Tensor:
         """The outputs at 1/2 resolution [N, C_out, ceil(H/2), ceil(W/2)]."""
-        f1 = self.l1(F.avg_pool2d(cues, 2, 2, ceil_mode=True, count_include_pad=False))
+        pooled = F.avg_pool2d(cues, 2, 2, ceil_mode=True, count_include_pad=False)
+        cl = channels_last(self.l1[0].weight)
+        if cl:  # NHWC inference layout (layout.use_channels_last); NCHW out
+            pooled = pooled.contiguous(memory_format=torch.channels_last)
+        f1 = self.l1(pooled)
         f2 = self.l2(f1)
         f3 = self.l3(f2)
         size = f1.shape[-2:]
         up = [F.interpolate(f, size=size, mode="bilinear", align_corners=False) for f in (f2, f3)]
-        return self.net(torch.cat([f1, *up], 1))
+        out = self.net(torch.cat([f1, *up], 1))
+        return out.contiguous() if cl else out
 
     def forward(self, cues: torch.Tensor) -> torch.Tensor:
         return F.interpolate(self.half(cues), size=cues.shape[-2:], mode="bilinear", align_corners=False)

@@ -23,6 +23,7 @@ from torch import nn
 
 from stereo_unc import mogel
 from stereo_unc.models.cues import N_BASE_CUES, CueHead, cue_features
+from stereo_unc.models.layout import channels_last
 from stereo_unc.models.matching import (
     census_bits,
     census_volume,
@@ -224,6 +225,9 @@ class RefineUNet(nn.Module):
         """Residual [N,1,H,W], MoG-EL raw parameters [N,4K,H,W] (each None where this U-Net was built without
         that output) and the full-resolution features f0. ``mog_full=False``: the MoG-EL parameters at the
         head's own 1/2 resolution [N,4K,H/2,W/2] (H, W multiples of 2^levels), before the bilinear upsampling."""
+        cl = channels_last(self.full[0].weight)
+        if cl:  # inference layout (use_channels_last): the convolutions run on NHWC, outputs come back NCHW
+            x = x.contiguous(memory_format=torch.channels_last)
         f0 = self.full(x)
         feats = [self.to_half(f0)]
         for d in self.down:
@@ -241,7 +245,9 @@ class RefineUNet(nn.Module):
         if self.res_head is not None and self.fuse is not None:
             yf = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
             res = self.res_head(self.fuse(torch.cat([yf, f0], 1)))
-        return res, mog, f0
+        if cl:
+            res, mog, f0 = (None if t is None else t.contiguous() for t in (res, mog, f0))
+        return res, mog, f0  # type: ignore[return-value]
 
 
 class FullResHead(nn.Module):

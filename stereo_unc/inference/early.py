@@ -1,0 +1,74 @@
+"""A pair's classical work, started on a thread before torch is imported (``stereo-unc predict``).
+
+A cold ``predict`` spends 1.3-1.6 s importing torch on one core while the other idles. The SGBM-prior models'
+classical inputs need only OpenCV and numpy: :func:`start` reads the first pair and runs what
+:meth:`stereo_unc.inference.predictor.Predictor.predict` will run on it - the optional resize (``scale``), the
+exposure gain, the coarse range pass and SGBM on the left and the mirrored pair - and files the results in
+:mod:`stereo_unc.inference.ahead`, keyed by the exact arrays and settings. The predictor's own calls then take
+them; where anything differs (other weights, options or images) they compute as usual, so outputs never
+depend on whether this ran. Nothing here reports errors: the main path meets them itself.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from typing import Any
+
+import cv2
+
+from stereo_unc.inference.exposure import normalise_exposure
+from stereo_unc.inference.range import MIN_SIZE, estimate_range_ahead, range_levels
+from stereo_unc.inference.sgbm import right_disparity_ahead, sgbm_ahead
+from stereo_unc.io.images import read_pair
+
+
+def sgbm_prior_config(weights: str) -> dict[str, Any] | None:
+    """The model configuration of registered ``weights`` when they take an SGBM prior, else None (a path, an
+    unknown name, SGBM itself, STTR). Reads the weights record only (no torch)."""
+    from stereo_unc.weights import get_record
+
+    try:
+        record = get_record(weights)
+    except Exception:  # noqa: BLE001 - not a registered name: the predictor reports what is wrong
+        return None
+    cfg = dict(record.config)
+    return cfg if record.kind == "network" and cfg.get("prior") == "sgbm" else None
+
+
+def start(left: str | None, right: str | None, weights: str, max_disp: int | None,
+          scale: float = 1.0) -> threading.Thread | None:
+    """Start the classical work of the pair ``left`` / ``right`` (two image files) for ``weights`` on a daemon
+    thread; None (nothing started) when they are not two files or the weights take no SGBM prior."""
+    if not (left and right and os.path.isfile(left) and os.path.isfile(right)) or not 0.05 <= scale <= 1.0:
+        return None
+    cfg = sgbm_prior_config(weights)
+    if cfg is None:
+        return None
+    worker = threading.Thread(target=_work, args=(left, right, cfg, max_disp, scale), name="stereo-unc-early",
+                              daemon=True)
+    worker.start()
+    return worker
+
+
+def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | None, scale: float) -> None:
+    """Predictor.predict's classical steps for one pair, each result filed ahead (see the module docstring)."""
+    try:
+        left, right = read_pair(left_path, right_path)
+        H, W = left.shape[:2]  # noqa: N806
+        if left.ndim != 3 or left.shape[2] != 3 or min(H, W) < MIN_SIZE:
+            return
+        if scale != 1.0:
+            w, h = max(MIN_SIZE, round(W * scale)), max(MIN_SIZE, round(H * scale))
+            left = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
+            right = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+        left, right, _ = normalise_exposure(left, right)
+        est = estimate_range_ahead(left, right) if max_disp is None else None
+        if max_disp is None and est is None:
+            return
+        md = range_levels(est, left.shape[1], max_disp, W / left.shape[1], {})
+        sgbm_ahead(left, right, md, pad_left=bool(cfg.get("sgbm_pad", False)))
+        if cfg.get("cue_head"):
+            right_disparity_ahead(left, right, md)
+    except Exception:  # noqa: BLE001, S110 - the main path recomputes and reports whatever failed here
+        return
