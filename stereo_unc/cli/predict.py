@@ -131,10 +131,12 @@ def predict(
         heap_ready()  # idempotent: also when the command fails before its first pair
 
 
-#: heap paged in ahead of the first prediction, per pixel of its left image (the default's first 741x497
-#: prediction takes 1.1 GB of fresh heap, ~3 KB per pixel), at most PREFAULT_MAX_BYTES; none for images that
-#: would want four times that (they are tiled, and their bands map their own memory)
-PREFAULT_BYTES_PER_PX = 2400
+#: heap paged in ahead of the first prediction, per pixel of its left image, at most PREFAULT_MAX_BYTES; none for
+#: images that would want four times that (they are tiled, and their bands map their own memory). The default's
+#: cold 741x497 predict peaks at 0.63 GB RSS without it; 800 B/px is reused in full (the same peak and fault
+#: count), while the 2400 B/px sized for the older, larger footprint raised the peak to 1.2 GB and the faults
+#: from 140 k to 280 k (and a larger process also takes longer to end: ~0.1 s per GB)
+PREFAULT_BYTES_PER_PX = 800
 PREFAULT_MAX_BYTES = 900 << 20
 
 

@@ -241,11 +241,14 @@ def encode_pair_outputs(o: PairOutputs, files: dict[str, Path], threads: int | N
         return {role: out[role] for role in files}
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="stereo-unc-write") as pool:
         rendered = {role: pool.submit(job) for role, job in pics.items()}  # first: the panel waits for these
-        encoded: dict[str, Future[bytes]] = {role: pool.submit(job) for role, job in maps.items()}
+
+        def panel() -> bytes:  # the longest job (a 1.5 MP PNG): queued next, so it starts once its tiles are
+            return _png(_panel(o, {role: fut.result() for role, fut in rendered.items()}))
+
+        encoded: dict[str, Future[bytes]] = {"panel": pool.submit(panel)}
+        encoded.update({role: pool.submit(job) for role, job in maps.items()})
         for role, fut in rendered.items():
             encoded[role] = pool.submit(lambda fut=fut: _png(fut.result()))
-        images = {role: fut.result() for role, fut in rendered.items()}
-        encoded["panel"] = pool.submit(lambda: _png(_panel(o, images)))
         return {role: encoded[role].result() for role in files}
 
 
