@@ -157,14 +157,24 @@ def _parse_record(path: Path) -> WeightsRecord:
     return WeightsRecord(**known, data=rest)
 
 
+_RECORDS: dict[tuple[Any, ...], dict[str, WeightsRecord]] = {}
+
+
 def records() -> dict[str, WeightsRecord]:
-    """All weights records, by name."""
-    out: dict[str, WeightsRecord] = {}
-    if SPEC_DIR.is_dir():
-        for p in sorted(SPEC_DIR.glob("*.toml")):
+    """All weights records, by name. Parsed once per state of the folder (file names, sizes and modification
+    times): a load reads them three times, and parsing the TOML files took 25 ms each time."""
+    if not SPEC_DIR.is_dir():
+        return {}
+    paths = sorted(SPEC_DIR.glob("*.toml"))
+    stamp = (str(SPEC_DIR), *((p.name, st.st_size, st.st_mtime_ns) for p in paths for st in [p.stat()]))
+    if stamp not in _RECORDS:
+        out: dict[str, WeightsRecord] = {}
+        for p in paths:
             r = _parse_record(p)
             out[r.name] = r
-    return out
+        _RECORDS.clear()
+        _RECORDS[stamp] = out
+    return dict(_RECORDS[stamp])
 
 
 def default_name() -> str:

@@ -100,9 +100,16 @@ def _ensure_registered() -> None:
                         "soft-argmin, then the same refinement and MoG-EL heads",
                         HybridStereo, HybridConfig(prior="learned")))
     try:
-        from stereo_unc.models.sttr import STTR_CONFIGS, build_sttr  # type: ignore[attr-defined]
+        from stereo_unc.models.sttr.config import STTR_CONFIGS
     except ImportError:  # STTR package not importable: hybrid models only
         return
 
     for key, cfg in STTR_CONFIGS.items():
-        register(ModelEntry(key, "sttr", f"STTR (Li et al., ICCV 2021): {cfg.description}", build_sttr, cfg))
+        register(ModelEntry(key, "sttr", f"STTR (Li et al., ICCV 2021): {cfg.description}", _build_sttr, cfg))
+
+
+def _build_sttr(cfg: Any, mog_k: int | None = None) -> nn.Module:
+    """stereo_unc.models.sttr.build_sttr, imported when an STTR model is first built."""
+    from stereo_unc.models.sttr.model import build_sttr
+
+    return build_sttr(cfg, mog_k)
