@@ -303,3 +303,32 @@ def test_predictor_half_resolution_path_equals_the_full_map(small_pair, blend):
     assert (half.components != full.components).mean() < 1e-3  # ties may flip at float rounding
     for f in ("p", "nu", "alpha", "beta", "gamma"):
         torch.testing.assert_close(getattr(half.params, f), getattr(full.params, f), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("alt", ["comparator", "kept"])
+def test_a_blend_that_falls_back_gives_the_comparator_exactly(small_pair, alt):
+    """cue_alt = "comparator": where the head's weight is ~0 the output is what ``--weights sgbm`` outputs, also
+    on a dark pair that the model sees brightened (the comparator runs on the pair as given). With "kept" (the
+    model's own gained, padded SGBM) it is not."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.models.registry import create_model
+    from stereo_unc.weights import LoadedWeights
+
+    torch.manual_seed(0)
+    cfg = {"K": 3, "width": 8, "levels": 3, "unc_branch": True, "alpha_min": 2.0, "cue_head": True,
+           "cue_blend": True, "sgbm_pad": True, "pad_untrusted": True, "cue_alt": alt}
+    model = create_model("hybrid-sgbm", cfg).eval()
+    with torch.no_grad():
+        model.cue.net[-1].weight[-1].zero_()
+        model.cue.net[-1].bias[-1] = -60.0  # w = sigmoid(-60): the blend's other end everywhere
+    left, right, _ = small_pair
+    dark_l, dark_r = (np.clip(np.rint(x * 0.2), 0, 255).astype(np.uint8) for x in (left, right))
+    pred = Predictor(loaded=LoadedWeights(model, "t", "", "t"))
+    assert pred.needs_comparator == (alt == "comparator")
+    got = pred.predict(dark_l, dark_r, max_disp=32)
+    assert got.meta["exposure"]["applied"]
+    ref = Predictor("sgbm").predict(dark_l, dark_r, max_disp=32).disparity
+    if alt == "comparator":
+        np.testing.assert_allclose(got.disparity, ref, rtol=0, atol=1e-5)
+    else:
+        assert np.abs(got.disparity - ref).max() > 0.5

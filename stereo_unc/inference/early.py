@@ -3,7 +3,8 @@
 A cold ``predict`` spends 1.3-1.6 s importing torch on one core while the other idles. The SGBM-prior models'
 classical inputs need only OpenCV and numpy: :func:`start` reads the first pair and runs what
 :meth:`stereo_unc.inference.predictor.Predictor.predict` will run on it - the optional resize (``scale``), the
-exposure gain, the coarse range pass and SGBM on the left and the mirrored pair - and files the results in
+exposure gain, the coarse range pass, SGBM on the left and the mirrored pair and, for a blend that falls back
+to the comparator, SGBM on the pair as given - and files the results in
 :mod:`stereo_unc.inference.ahead`, keyed by the exact arrays and settings. The predictor's own calls then take
 them; where anything differs (other weights, options or images) they compute as usual, so outputs never
 depend on whether this ran. Nothing here reports errors: the main path meets them itself.
@@ -62,13 +63,24 @@ def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | 
             w, h = max(MIN_SIZE, round(W * scale)), max(MIN_SIZE, round(H * scale))
             left = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
             right = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+        l0, r0 = left, right
         left, right, _ = normalise_exposure(left, right)
+        sx = W / left.shape[1]
         est = estimate_range_ahead(left, right) if max_disp is None else None
         if max_disp is None and est is None:
             return
-        md = range_levels(est, left.shape[1], max_disp, W / left.shape[1], {})
+        md = range_levels(est, left.shape[1], max_disp, sx, {})
         sgbm_ahead(left, right, md, pad_left=bool(cfg.get("sgbm_pad", False)))
         if cfg.get("cue_head"):
             right_disparity_ahead(left, right, md)
+        if cfg.get("cue_blend") and cfg.get("cue_alt") == "comparator":  # Predictor.prior_for's comparator
+            if l0 is not left and max_disp is None:
+                est0 = estimate_range_ahead(l0, r0)
+                if est0 is None:
+                    return
+                md = range_levels(est0, l0.shape[1], None, sx, {})
+            elif l0 is not left:
+                md = range_levels(None, l0.shape[1], max_disp, sx, {})
+            sgbm_ahead(l0, r0, md)
     except Exception:  # noqa: BLE001, S110 - the main path recomputes and reports whatever failed here
         return

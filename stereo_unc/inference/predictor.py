@@ -133,16 +133,37 @@ class Predictor:
         """Whether the model takes a classical SGBM prior as input (hybrid-sgbm family)."""
         return self.family == "hybrid" and getattr(self.model.cfg, "prior", None) == "sgbm"
 
-    def prior_for(self, left: np.ndarray, right: np.ndarray, md: int) -> tuple[torch.Tensor, ...]:
+    @property
+    def needs_comparator(self) -> bool:
+        """Whether the model's blend falls back to the plain comparator (HybridConfig.cue_alt "comparator")."""
+        cfg = getattr(self.model, "cfg", None)
+        return bool(getattr(cfg, "cue_blend", False)) and getattr(cfg, "cue_alt", "kept") == "comparator"
+
+    def prior_for(self, left: np.ndarray, right: np.ndarray, md: int,
+                  given: tuple[np.ndarray, np.ndarray, int] | None = None) -> tuple[torch.Tensor, ...]:
         """The model's classical prior for one uint8 pair, as [1,1,H,W] tensors on the device: SGBM's filled
-        disparity and validity, and for a cue head (``cue_head``) SGBM's right-view disparity."""
+        disparity and validity, for a cue head (``cue_head``) SGBM's right-view disparity, and where the blend
+        falls back to the comparator (:attr:`needs_comparator`) the comparator's disparity: SGBM on ``given``
+        (the pair as given, before the exposure gain, and its own range; default ``left``, ``right``, ``md``),
+        unpadded, devkit-filled, i.e. what ``--weights sgbm`` outputs."""
         d, v = prior_tensors(self.model.cfg, left, right, md)
         out = [d[None], v[None]]
         if getattr(self.model.cfg, "cue_head", False):
             from stereo_unc.models.cues import right_disparity
 
             out.append(torch.from_numpy(right_disparity(left, right, md))[None, None])
+            if self.needs_comparator:
+                l0, r0, md0 = given if given is not None else (left, right, md)
+                out.append(torch.from_numpy(sgbm(l0, r0, md0).disparity)[None, None])
         return tuple(t.to(self.device) for t in out)
+
+    def _given(self, l0: np.ndarray, r0: np.ndarray, left: np.ndarray, md: int, max_disp: int | None,
+               sx: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """The comparator's inputs (:meth:`prior_for`): the pair before the gain and its own range (the same
+        range when no gain was applied); None when the model does not need them."""
+        if self.model is None or not self.needs_comparator:
+            return None
+        return l0, r0, md if l0 is left else search_range(l0, r0, max_disp, sx, {})
 
     @property
     def has_uncertainty(self) -> bool:
@@ -178,6 +199,8 @@ class Predictor:
             kw["prior_disp"], kw["prior_valid"] = prior[0], prior[1]
             if len(prior) > 2:
                 kw["prior_right"] = prior[2]
+            if len(prior) > 3:
+                kw["prior_alt"] = prior[3]
         # without gradients a cue-head hybrid returns its MoG-EL parameters at 1/2 resolution, and the moments
         # are built from them in row chunks (_band_maps): no full-resolution 4K-channel map
         half = hasattr(self.model, "half_mog") and not torch.is_grad_enabled()
@@ -212,10 +235,12 @@ class Predictor:
         h, w = left.shape[:2]
         sx = W / w
         t = time.perf_counter()
+        l0, r0 = left, right
         left, right = self._exposure(left, right, meta)
         md = self._range(left, right, max_disp, sx, meta)
+        given = self._given(l0, r0, left, md, max_disp, sx)
         timings["range"] = time.perf_counter() - t
-        pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap)
+        pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap, given=given)
         _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
         if scale != 1.0:
             pred = _upscale(pred, W, H, sx)
@@ -266,13 +291,14 @@ class Predictor:
         lefts, rights = list(lefts), list(rights)
         for i, (left, right) in enumerate(zip(lefts, rights, strict=True)):
             meta: dict[str, Any] = {"input_size": [left.shape[1], left.shape[0]], "scale": 1.0}
+            l0, r0 = left, right
             left, right = self._exposure(left, right, meta)
             lefts[i], rights[i] = left, right
             mds.append(self._range(left, right, max_disp, 1.0, meta))
             metas.append(meta)
             if self.has_sgbm_prior:
                 t = time.perf_counter()
-                priors.append(self.prior_for(left, right, mds[-1]))
+                priors.append(self.prior_for(left, right, mds[-1], self._given(l0, r0, left, mds[-1], max_disp, 1.0)))
                 t_sgbm += time.perf_counter() - t
         lt = torch.cat([to_tensor(a, self.device) for a in lefts])
         rt = torch.cat([to_tensor(b, self.device) for b in rights])
@@ -368,7 +394,8 @@ class Predictor:
     def _run(self, left: np.ndarray, right: np.ndarray, md: int, keep_params: bool,
              timings: dict[str, float], tile_rows: int | None = None,
              batched: tuple[dict[str, torch.Tensor], int] | None = None,
-             tile_overlap: int | None = None) -> Prediction:
+             tile_overlap: int | None = None,
+             given: tuple[np.ndarray, np.ndarray, int] | None = None) -> Prediction:
         t = time.perf_counter()
         if batched is not None:  # predict_many already ran the network on the whole batch
             band_sums: list[dict[str, np.ndarray]] = [{}]
@@ -380,7 +407,7 @@ class Predictor:
         lt, rt = to_tensor(left, self.device), to_tensor(right, self.device)
         prior = None
         if self.has_sgbm_prior:
-            prior = self.prior_for(left, right, md)
+            prior = self.prior_for(left, right, md, given)
             timings["sgbm"] = time.perf_counter() - t
             t = time.perf_counter()
         h = left.shape[0]

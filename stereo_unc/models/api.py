@@ -34,15 +34,16 @@ def forward(
     max_disp: int | None = None,
     downsample: int | None = None,
     prior_right: torch.Tensor | None = None,
+    prior_alt: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """Run ``model`` on RGB tensors in [0, 1] ([N,3,H,W]); returns the model's output dict.
 
-    Hybrid models take the optional SGBM prior (``prior_right``: SGBM's right-view disparity, for a cue head)
-    and disparity range; STTR takes ImageNet-normalised input
-    (done here) and an optional attention stride.
+    Hybrid models take the optional SGBM prior (``prior_right``: SGBM's right-view disparity, for a cue head;
+    ``prior_alt``: the comparator's disparity, for a blend with ``cue_alt = "comparator"``) and disparity range;
+    STTR takes ImageNet-normalised input (done here) and an optional attention stride.
     """
     if model_family(model) == "hybrid":
-        kw = {"prior_right": prior_right} if prior_right is not None else {}
+        kw = {k: v for k, v in (("prior_right", prior_right), ("prior_alt", prior_alt)) if v is not None}
         return model(left, right, prior_disp=prior_disp, prior_valid=prior_valid, max_disp=max_disp, **kw)
     mean, std = IMAGENET_MEAN.to(left), IMAGENET_STD.to(left)
     kwargs = {"downsample": downsample} if downsample else {}

@@ -105,6 +105,11 @@ class HybridConfig:
     # the plain comparator); starts at w ~ 0.95, near gamma. Lets real-data training fall back to SGBM where,
     # on real images, its own match was better than the synthetic-trained refinement.
     cue_blend: bool = False
+    # With cue_blend: the blend's other end a. "kept": kept_prior_fill(d0, valid) of the model's own SGBM prior
+    # (computed on the exposure-gained, padded pair). "comparator": the plain comparator itself, SGBM on the pair
+    # as given (no gain, no padding, its own range pass) devkit-filled (the ``prior_alt`` input; computed here
+    # when not given), so that where the head falls back it gives exactly what ``--weights sgbm`` gives.
+    cue_alt: str = "kept"
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it put alpha at 1 + EPS on nearly every pixel (shipped default up to session 6: 99 % of
     # synthetic pixels below 1 + 6e-6), so their variances are ~1e6 times the squared Student-t scale.
@@ -311,9 +316,11 @@ class HybridStereo(nn.Module):
         prior_valid: torch.Tensor | None = None,
         max_disp: int | None = None,
         prior_right: torch.Tensor | None = None,
+        prior_alt: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """``prior_right``: SGBM's right-view disparity [N,1,H,W] (NaN = none), read by the cue head
-        (``cfg.cue_head``); computed here when not given."""
+        (``cfg.cue_head``); ``prior_alt``: the blend's other end with ``cfg.cue_alt == "comparator"``
+        [N,1,H,W]. Each is computed here when not given."""
         max_disp = int(max_disp or self.cfg.max_disp)
         n, _, h, w = left.shape
         if self.coarse is None:
@@ -395,7 +402,7 @@ class HybridStereo(nn.Module):
                 # predictor upsamples them row chunk by row chunk into the moments (interpolate_rows)
                 if self.cfg.cue_blend:
                     wl = F.interpolate(cue_half[:, -1:], size=(h, w), mode="bilinear", align_corners=False)
-                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
+                    gamma = blend_disparity(self._blend_alt(left, right, d0, valid, prior_alt, max_disp), gamma, wl)
                 return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_half": cue_half[:, : 4 * k]}
             if not torch.is_grad_enabled():
                 # inference: upsample [blend logit (or a spare channel), MoG-EL] as one map and write gamma into
@@ -404,14 +411,15 @@ class HybridStereo(nn.Module):
                 raw = F.interpolate(torch.cat([first, cue_half[:, : 4 * k]], 1), size=(h, w), mode="bilinear",
                                     align_corners=False)
                 if self.cfg.cue_blend:
-                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, raw[:, :1].clone())
+                    alt = self._blend_alt(left, right, d0, valid, prior_alt, max_disp)
+                    gamma = blend_disparity(alt, gamma, raw[:, :1].clone())
                 raw[:, :1] = gamma
                 mog = raw[:, 1:]
             else:
                 mog = F.interpolate(cue_half, size=(h, w), mode="bilinear", align_corners=False)
                 if self.cfg.cue_blend:
                     mog, wl = mog[:, :-1], mog[:, -1:]
-                    gamma = blend_disparity(kept_prior_fill(d0, valid), gamma, wl)
+                    gamma = blend_disparity(self._blend_alt(left, right, d0, valid, prior_alt, max_disp), gamma, wl)
         if raw is None:
             raw = torch.cat([gamma, mog], 1)
         if self.cfg.alpha_min != 1.0:
@@ -422,6 +430,17 @@ class HybridStereo(nn.Module):
                 raw[:, 1 + 2 * k : 1 + 3 * k] = floored
         raw = raw.permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
+
+    def _blend_alt(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
+                   prior_alt: torch.Tensor | None, max_disp: int) -> torch.Tensor:
+        """The blend's other end ``a`` [N,1,H,W] (HybridConfig.cue_alt)."""
+        if self.cfg.cue_alt == "kept":
+            return kept_prior_fill(d0, valid)
+        if self.cfg.cue_alt != "comparator":
+            raise ValueError(f"cue_alt must be 'kept' or 'comparator', got {self.cfg.cue_alt!r}")
+        if prior_alt is None:
+            prior_alt = sgbm_prior(left, right, max_disp, HybridConfig())[0]  # unpadded SGBM, devkit-filled
+        return prior_alt.to(d0.dtype)
 
     def _cue_mog(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
                  gamma: torch.Tensor, mog: torch.Tensor, at_gamma: torch.Tensor, prior_right: torch.Tensor | None,

@@ -45,6 +45,7 @@ class CachedScene:
     meta: dict[str, Any] = field(default_factory=dict)
     d0: np.ndarray | None = None
     alt: np.ndarray | None = None  # derived from d0 (alt_of), not saved
+    comp: np.ndarray | None = None  # the comparator's disparity (add_comparator), float32 [H,W]
 
 
 @dataclass(frozen=True)
@@ -65,9 +66,11 @@ class FitConfig:
     blend: bool = False  # also learn the prior / refinement weight (HybridConfig.cue_blend)
     w_l1: float = 0.5  # with blend: weight of smooth-L1(final disparity, GT) beside the MoG-EL loss
     max_pixels: int = 8192  # GT pixels per crop that enter the loss
+    alt: str = "kept"  # the blend's other end (HybridConfig.cue_alt): "kept" or "comparator"
 
 
-def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False) -> tuple[Any, dict[str, Any]]:
+def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False,
+              alt: str = "kept") -> tuple[Any, dict[str, Any]]:
     """The source weights' model rebuilt with a (fresh) cue head; returns (model, its config dict)."""
     from stereo_unc.models.registry import create_model
     from stereo_unc.weights import load_weights
@@ -75,6 +78,8 @@ def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False) -> tup
     lw = load_weights(source)
     src = lw.model
     cfg = {**src.cfg.to_dict(), "cue_head": True, "cue_width": width, "cue_blend": blend}
+    if alt != "kept":
+        cfg["cue_alt"] = alt
     model = create_model("hybrid-sgbm", cfg)
     missing, unexpected = model.load_state_dict(src.state_dict(), strict=False)
     if unexpected or any(not k.startswith("cue.") for k in missing):
@@ -106,7 +111,7 @@ def _params(raw_mog: torch.Tensor, gamma: torch.Tensor, K: int, alpha_min: float
     return mogel.activate(torch.cat([gamma, raw_mog], 1).permute(0, 2, 3, 1), K)
 
 
-def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int) -> tuple[np.ndarray, ...]:
+def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int, alt: str = "kept") -> tuple[np.ndarray, ...]:
     """A random crop (cues, gamma, GT, d0) of a cached scene, preferring crops with GT."""
     _, h, w = s.cues.shape
     ch, cw = min(ch, h), min(cw, w)
@@ -117,12 +122,17 @@ def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int) -> tuple[n
         if known[y : y + ch, x : x + cw].mean() > 0.05:
             break
     sl = (slice(y, y + ch), slice(x, x + cw))
-    return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], alt_of(s)[sl]
+    return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], alt_of(s, alt)[sl]
 
 
-def alt_of(s: CachedScene) -> np.ndarray:
-    """The blend's other end for a cached scene: SGBM's kept matches devkit-filled
-    (stereo_unc.models.hybrid.kept_prior_fill of d0 and the validity cue), float32 [H,W]; gamma without d0."""
+def alt_of(s: CachedScene, alt: str = "kept") -> np.ndarray:
+    """The blend's other end for a cached scene, float32 [H,W] (HybridConfig.cue_alt): "kept", SGBM's kept
+    matches devkit-filled (stereo_unc.models.hybrid.kept_prior_fill of d0 and the validity cue; gamma without
+    d0); "comparator", the comparator's disparity (:func:`add_comparator`)."""
+    if alt == "comparator":
+        if s.comp is None:
+            raise ValueError(f"{s.kind}/{s.name}: no comparator disparity cached (cue_fit.add_comparator)")
+        return s.comp
     if s.d0 is None:
         return s.gamma
     if s.alt is None:
@@ -142,29 +152,29 @@ def head_outputs(head: CueHead, cues: torch.Tensor, gamma: torch.Tensor, alt: to
 
 
 def predict_head(head: CueHead, s: CachedScene, K: int, alpha_min: float,  # noqa: N803
-                 scale: float = 1.0) -> tuple[mogel.MoGParams, np.ndarray]:
+                 scale: float = 1.0, alt: str = "kept") -> tuple[mogel.MoGParams, np.ndarray]:
     """The head's parameters ([1,H,W,...], scaled by ``scale``: calibration) and final disparity on a scene."""
     with torch.no_grad():
         raw, disp = head_outputs(head, torch.from_numpy(s.cues.astype(np.float32))[None], torch.from_numpy(s.gamma),
-                                 torch.from_numpy(alt_of(s)), K, alpha_min)
+                                 torch.from_numpy(alt_of(s, alt)), K, alpha_min)
         p = _params(raw[None], disp[None, None], K, alpha_min)
     return mogel.rescale(p, scale), disp.numpy()
 
 
 def score(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float,  # noqa: N803
-          scale: float = 1.0) -> dict[str, Any]:
+          scale: float = 1.0, alt: str = "kept") -> dict[str, Any]:
     """Ranking metrics of the head's total variance per scene and their means per dataset kind."""
     from stereo_unc.evaluation.uncertainty_metrics import summarise_uncertainty
 
     per: list[dict[str, Any]] = []
     for s in scenes:
-        params, disp = predict_head(head, s, K, alpha_min, scale)
+        params, disp = predict_head(head, s, K, alpha_min, scale, alt)
         m = mogel.moments(params)
         tot = (m.aleatoric + m.epistemic)[0].numpy().astype(np.float64)
         ok = np.isfinite(s.gt) & np.isfinite(tot)
         err = np.abs(disp[ok].astype(np.float64) - s.gt[ok])
         err0 = np.abs(s.gamma[ok].astype(np.float64) - s.gt[ok])
-        err_alt = np.abs(alt_of(s)[ok].astype(np.float64) - s.gt[ok])
+        err_alt = np.abs(alt_of(s, alt)[ok].astype(np.float64) - s.gt[ok])
         u = summarise_uncertainty(err, tot[ok])
         per.append({"kind": s.kind, "name": s.name, "spearman": u["spearman"], "ause_epe": u["ause_epe"],
                     "epe": float(err.mean()), "epe_gamma": float(err0.mean()), "epe_alt": float(err_alt.mean())})
@@ -205,7 +215,7 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
             pools = by_kind[kinds[(step * cfg.batch + b) % len(kinds)]]  # datasets alternate: equal weight
             pool = pools[int(rng.integers(len(pools)))]
             s = pool[int(rng.integers(len(pool)))]
-            c, g, y, d0 = _crop(s, rng, cfg.crop_h, cfg.crop_w)
+            c, g, y, d0 = _crop(s, rng, cfg.crop_h, cfg.crop_w, cfg.alt)
             known = np.flatnonzero(np.isfinite(y).ravel())
             if known.size > cfg.max_pixels:  # the loss on a random subset of the GT pixels
                 known = rng.choice(known, cfg.max_pixels, replace=False)
@@ -226,7 +236,7 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
         opt.step()
         sched.step()
         if step % cfg.val_every == 0 or step == cfg.steps:
-            sc = score(head, val, cfg.K, cfg.alpha_min) if val else {"selection": float("nan"), "mean": {}}
+            sc = score(head, val, cfg.K, cfg.alpha_min, alt=cfg.alt) if val else {"selection": float("nan"), "mean": {}}
             rec = {"step": step, "loss": float(total.detach()), "val": sc["mean"], "selection": sc["selection"],
                    "minutes": round((time.perf_counter() - t0) / 60, 2)}
             hist.append(rec)
@@ -239,7 +249,7 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
 
 
 def calibrate(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float,  # noqa: N803
-              max_pixels: int = 60_000, seed: int = 0) -> Any:
+              max_pixels: int = 60_000, seed: int = 0, alt: str = "kept") -> Any:
     """Fit the predictive scale on ``scenes`` (a random subset of at most ``max_pixels`` GT pixels)."""
     from stereo_unc.calibration import fit_scale
 
@@ -247,7 +257,7 @@ def calibrate(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: f
     parts: dict[str, list[torch.Tensor]] = {f: [] for f in fields}
     ys = []
     for s in scenes:
-        p, _ = predict_head(head, s, K, alpha_min)
+        p, _ = predict_head(head, s, K, alpha_min, alt=alt)
         ok = torch.from_numpy(np.isfinite(s.gt))
         for f in fields:
             parts[f].append(getattr(p, f)[0][ok])
@@ -258,12 +268,13 @@ def calibrate(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: f
     return fit_scale(flat, y[idx])
 
 
-def export(source: str, head: CueHead, out: str | Path, scale: float, meta: dict[str, Any]) -> str:
+def export(source: str, head: CueHead, out: str | Path, scale: float, meta: dict[str, Any],
+           alt: str = "kept") -> str:
     """Weights = the source model + ``head`` as its cue head, calibration ``scale``; returns the sha256."""
     from stereo_unc.training.checkpoint import FORMAT
     from stereo_unc.weights import sha256_file
 
-    model, cfg = cue_model(source, width=head.width, blend=head.blend)
+    model, cfg = cue_model(source, width=head.width, blend=head.blend, alt=alt)
     if head.net[-1].out_channels != 4 * int(cfg["K"]) + (1 if head.blend else 0):
         raise ValueError("the head's K differs from the source model's")
     model.cue.load_state_dict(head.state_dict())
@@ -283,7 +294,7 @@ def save_cached(s: CachedScene, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.part.npz")
-    extra = {"d0": s.d0} if s.d0 is not None else {}
+    extra = {k: v for k, v in (("d0", s.d0), ("comp", s.comp)) if v is not None}
     np.savez(tmp, cues=s.cues, gamma=s.gamma, gt=s.gt, kind=s.kind, name=s.name, meta=json.dumps(s.meta), **extra)
     tmp.replace(path)
 
@@ -292,7 +303,7 @@ def load_cached(path: str | Path) -> CachedScene:
     """Read a scene written by :func:`save_cached`."""
     z = np.load(path)
     return CachedScene(str(z["kind"]), str(z["name"]), z["cues"], z["gamma"], z["gt"], json.loads(str(z["meta"])),
-                       z["d0"] if "d0" in z.files else None)
+                       z["d0"] if "d0" in z.files else None, comp=z["comp"] if "comp" in z.files else None)
 
 
 def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
@@ -332,25 +343,50 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     return paths
 
 
-def add_prior(path: str | Path, root: str | Path, source: str = SOURCE) -> bool:
-    """Fill in the SGBM prior d0 of a scene cached without it (recomputed from the same, possibly corrupted,
-    pair at the cached range); returns whether the file changed."""
-    from stereo_unc.models.hybrid import classical_prior
+def _cached_pair(s: CachedScene, root: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """The (possibly corrupted) pair a cached scene was made from."""
     from stereo_unc.training.realdev import scenes
-    from stereo_unc.weights import load_weights
 
-    s = load_cached(path)
-    if s.d0 is not None:
-        return False
-    base, _, corr = s.name.partition("@")
+    base = s.name.partition("@")[0]
     sc = next(x for x in scenes(root) if x.kind == s.kind and x.name == base)
     left, right, _ = sc.load()
     if s.meta.get("corrupt"):
         from stereo_unc.evaluation.corrupt import parse_corruptions
 
         left, right = parse_corruptions(s.meta["corrupt"])[0].apply(left, right, f"{sc.kind}/{sc.name}")
+    return left, right
+
+
+def add_prior(path: str | Path, root: str | Path, source: str = SOURCE) -> bool:
+    """Fill in the SGBM prior d0 of a scene cached without it (recomputed from the same, possibly corrupted,
+    pair at the cached range); returns whether the file changed."""
+    from stereo_unc.models.hybrid import classical_prior
+    from stereo_unc.weights import load_weights
+
+    s = load_cached(path)
+    if s.d0 is not None:
+        return False
+    left, right = _cached_pair(s, root)
     cfg = load_weights(source).model.cfg
     s.d0 = classical_prior(cfg, left, right, int(round(s.meta["max_disp"]))).disparity.astype(np.float32)
+    save_cached(s, path)
+    return True
+
+
+def add_comparator(path: str | Path, root: str | Path) -> bool:
+    """Fill in the comparator's disparity of a cached scene (HybridConfig.cue_alt "comparator"): SGBM on the
+    same, possibly corrupted, pair as given (no gain, no padding) at its own range (KITTI 192 px, as the cache
+    and the benchmarks use; Middlebury the range pass), devkit-filled, as ``--weights sgbm`` predicts it;
+    returns whether the file changed."""
+    from stereo_unc.inference.range import search_range
+    from stereo_unc.inference.sgbm import sgbm
+
+    s = load_cached(path)
+    if s.comp is not None:
+        return False
+    left, right = _cached_pair(s, root)
+    md = search_range(left, right, 192 if s.kind == "kitti" else None, 1.0, {})
+    s.comp = sgbm(left, right, md).disparity.astype(np.float32)
     save_cached(s, path)
     return True
 
@@ -375,6 +411,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     f.add_argument("--steps", type=int, default=1500)
     f.add_argument("--blend", action="store_true")
     f.add_argument("--with-corrupted", action="store_true", help="train on the corrupted copies too")
+    f.add_argument("--only-corrupt", default="", help="with --with-corrupted: only these copies, e.g. dark-3,noise-3")
+    f.add_argument("--alt", default="kept", choices=("kept", "comparator"), help="the blend's other end")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--threads", type=int, default=1)
     e = sub.add_parser("export", help="calibrate on the clean train scenes and write weights")
@@ -389,32 +427,39 @@ def main(argv: Sequence[str] | None = None) -> None:
     torch.set_num_threads(getattr(a, "threads", 1) or 1)
     if a.cmd == "fit":
         paths = sorted(glob.glob(f"{a.cache}/train/*.npz"))
-        if not a.with_corrupted:
-            paths = [p for p in paths if "@" not in Path(p).name]
+        only = {x for x in a.only_corrupt.split(",") if x}
+        paths = [p for p in paths if "@" not in Path(p).name
+                 or (a.with_corrupted and (not only or Path(p).stem.partition("@")[2] in only))]
+        val_paths = sorted(glob.glob(f"{a.cache}/val/*.npz"))
         for p in paths:
             add_prior(p, a.root)
+            if a.alt == "comparator":
+                add_comparator(p, a.root)
+        if a.alt == "comparator":
+            for p in val_paths:
+                add_comparator(p, a.root)
         train = [load_cached(p) for p in paths]
-        val = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/val/*.npz"))]
-        cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed)
+        val = [load_cached(p) for p in val_paths]
+        cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed, alt=a.alt)
         head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True))
         from stereo_unc.training.checkpoint import save_atomic
 
         save_atomic({"state": head.state_dict(), "cfg": dict(cfg.__dict__), "info": json.dumps(info),
                      "train": [s.name for s in train], "val": [s.name for s in val]}, a.out)
-        print(json.dumps(score(head, val, cfg.K, cfg.alpha_min)["mean"]))
+        print(json.dumps(score(head, val, cfg.K, cfg.alpha_min, alt=cfg.alt)["mean"]))
         return
     obj = torch.load(a.head, map_location="cpu", weights_only=True)
     cfg = FitConfig(**obj["cfg"])
     head = CueHead(int(obj["state"]["l1.0.weight"].shape[1]), cfg.K, cfg.width, blend=cfg.blend)
     head.load_state_dict(obj["state"])
     clean = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/train/*.npz")) if "@" not in Path(p).name]
-    cal = calibrate(head, clean, cfg.K, cfg.alpha_min)
+    cal = calibrate(head, clean, cfg.K, cfg.alpha_min, alt=cfg.alt)
     val = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/val/*.npz"))]
     meta = {"recipe": "stereo_unc.training.cue_fit", "train_scenes": obj["train"], "val_scenes": obj["val"],
             "calibration": cal.to_dict(), "fit": obj["cfg"]}
-    digest = export(SOURCE, head, a.out, cal.scale, meta)
+    digest = export(SOURCE, head, a.out, cal.scale, meta, alt=cfg.alt)
     print(json.dumps({"sha256": digest, "calibration": cal.to_dict(),
-                      "val": score(head, val, cfg.K, cfg.alpha_min, cal.scale)["mean"]}))
+                      "val": score(head, val, cfg.K, cfg.alpha_min, cal.scale, cfg.alt)["mean"]}))
 
 
 if __name__ == "__main__":
