@@ -204,6 +204,24 @@ def test_fit_learns_a_cue_that_predicts_the_error():
     assert info["best_step"] in (100, 200) and sc["selection"] == pytest.approx(info["best_selection"])
 
 
+def test_fit_from_a_head_keeps_it_unless_training_beats_it():
+    """``init``: the starting head is scored as step 0; with no steps it comes back unchanged, and the comparator
+    end needs the cached comparator disparity."""
+    from stereo_unc.training.cue_fit import FitConfig, alt_of, fit
+
+    train = [_toy_scene(0, "kitti"), _toy_scene(1, "middlebury")]
+    val = [_toy_scene(9, "kitti"), _toy_scene(10, "middlebury")]
+    cfg = FitConfig(K=2, width=8, steps=0, batch=2, crop_h=48, crop_w=64)
+    start = CueHead(train[0].cues.shape[0], cfg.K, cfg.width).state_dict()
+    head, info = fit(train, val, cfg, log=lambda _m: None, init=start)
+    assert info["best_step"] == 0 and info["history"][0]["step"] == 0
+    assert all(torch.equal(v, start[k]) for k, v in head.state_dict().items())
+    with pytest.raises(ValueError, match="comparator"):
+        alt_of(train[0], "comparator")
+    train[0].comp = np.ones_like(train[0].gamma)
+    assert alt_of(train[0], "comparator") is train[0].comp
+
+
 def test_range_estimate_flags_noise_and_keeps_textured_pairs():
     from stereo_unc.data.synthetic import SynthConfig, render_pair
     from stereo_unc.inference.predictor import estimate_range

@@ -193,12 +193,16 @@ def score(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float
 
 
 def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig,
-        log: Callable[[str], None] = print) -> tuple[CueHead, dict[str, Any]]:
-    """Train a head; returns the best head on the validation scenes and the history."""
+        log: Callable[[str], None] = print,
+        init: dict[str, torch.Tensor] | None = None) -> tuple[CueHead, dict[str, Any]]:
+    """Train a head (from ``init``, a head's state dict, when given); returns the best head on the validation
+    scenes (the starting head counts as step 0) and the history."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     cin = int(train[0].cues.shape[0])
     head = CueHead(cin, cfg.K, cfg.width, blend=cfg.blend)
+    if init is not None:
+        head.load_state_dict(init)
     opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps)
     kinds = sorted({s.kind for s in train})
@@ -207,6 +211,11 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
                                [s for s in train if s.kind == k and "@" in s.name]) if p] for k in kinds}
     best: tuple[float, dict[str, torch.Tensor], int] | None = None
     hist: list[dict[str, Any]] = []
+    if init is not None and val:
+        sc0 = score(head, val, cfg.K, cfg.alpha_min, alt=cfg.alt)
+        hist.append({"step": 0, "val": sc0["mean"], "selection": sc0["selection"]})
+        log(json.dumps(hist[-1]))
+        best = (sc0["selection"], {k: v.clone() for k, v in head.state_dict().items()}, 0)
     t0 = time.perf_counter()
     for step in range(1, cfg.steps + 1):
         opt.zero_grad()
@@ -413,6 +422,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     f.add_argument("--with-corrupted", action="store_true", help="train on the corrupted copies too")
     f.add_argument("--only-corrupt", default="", help="with --with-corrupted: only these copies, e.g. dark-3,noise-3")
     f.add_argument("--alt", default="kept", choices=("kept", "comparator"), help="the blend's other end")
+    f.add_argument("--init-from", default=None, help="start from the cue head of these weights (name or path)")
+    f.add_argument("--lr", type=float, default=FitConfig.lr)
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--threads", type=int, default=1)
     e = sub.add_parser("export", help="calibrate on the clean train scenes and write weights")
@@ -440,8 +451,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                 add_comparator(p, a.root)
         train = [load_cached(p) for p in paths]
         val = [load_cached(p) for p in val_paths]
-        cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed, alt=a.alt)
-        head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True))
+        cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed, alt=a.alt, lr=a.lr)
+        init = None
+        if a.init_from:
+            from stereo_unc.weights import load_weights
+
+            init = load_weights(a.init_from).model.cue.state_dict()
+        head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True), init=init)
         from stereo_unc.training.checkpoint import save_atomic
 
         save_atomic({"state": head.state_dict(), "cfg": dict(cfg.__dict__), "info": json.dumps(info),
