@@ -38,14 +38,17 @@ def sgbm_prior_config(weights: str) -> dict[str, Any] | None:
 
 
 def start(left: str | None, right: str | None, weights: str, max_disp: int | None,
-          scale: float = 1.0) -> threading.Thread | None:
+          scale: float = 1.0, threads: int | None = None) -> threading.Thread | None:
     """Start the classical work of the pair ``left`` / ``right`` (two image files) for ``weights`` on a daemon
-    thread; None (nothing started) when they are not two files or the weights take no SGBM prior."""
+    thread; None (nothing started) when they are not two files or the weights take no SGBM prior. ``threads``:
+    OpenCV's thread count from now on (``--threads``; the predictor sets the same)."""
     if not (left and right and os.path.isfile(left) and os.path.isfile(right)) or not 0.05 <= scale <= 1.0:
         return None
     cfg = sgbm_prior_config(weights)
     if cfg is None:
         return None
+    if threads is not None and threads >= 1:
+        cv2.setNumThreads(threads)
     worker = threading.Thread(target=_work, args=(left, right, cfg, max_disp, scale), name="stereo-unc-early",
                               daemon=True)
     worker.start()
