@@ -216,6 +216,8 @@ def cold(a: argparse.Namespace) -> None:
                                  "total_s_median": statistics.median(w["stages_s"]["total"]["median"]
                                                                       for w in warm[name]),
                                  "blocks": warm[name]}
+    if "reference" in res and "current" in res:
+        res["ratio_wall_current_over_reference"] = res["current"]["wall_s_median"] / res["reference"]["wall_s_median"]
     from stereo_unc.io.atomic import atomic_write_text
 
     atomic_write_text(Path(a.out), json.dumps(res, indent=2) + "\n", overwrite=True)
@@ -233,6 +235,8 @@ def cold(a: argparse.Namespace) -> None:
     for n in names:
         if "warm" in res[n]:
             print(_fmt_row(f"warm total ({n})", [f"{res[n]['warm']['total_s_median']:.3f}"]))
+    if "ratio_wall_current_over_reference" in res:
+        print(f"ratio current / reference (wall, median): {res['ratio_wall_current_over_reference']:.2f}")
     print(f"target: cold wall <= {TARGET_COLD_S} s")
 
 
