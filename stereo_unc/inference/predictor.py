@@ -93,7 +93,8 @@ class Predictor:
             if threads < 1:
                 raise OptionError(f"--threads must be >= 1, got {threads}")
             torch.set_num_threads(threads)
-            cv2.setNumThreads(threads)
+            if cv2.getNumThreads() != threads:  # not while inference.early's SGBM may run with the same count
+                cv2.setNumThreads(threads)
         t0 = time.perf_counter()
         self.loaded: LoadedWeights = loaded if loaded is not None else load_weights(weights)
         self.load_seconds = time.perf_counter() - t0
