@@ -134,3 +134,16 @@ def test_quiet_gc_is_ended_by_settle_gc():
     finally:
         gc.unfreeze()
         gc.enable()
+
+
+def test_calib_ndisp_is_the_range_predict_will_search(tmp_path):
+    from stereo_unc.inference.early import calib_ndisp
+
+    good = tmp_path / "calib.txt"
+    good.write_text("cam0=[1000 0 300; 0 1000 200; 0 0 1]\ncam1=[1000 0 310; 0 1000 200; 0 0 1]\ndoffs=10\n"
+                    "baseline=100\nwidth=640\nheight=480\nndisp=64\n")
+    assert calib_ndisp(str(good)) == 64
+    bad = tmp_path / "bad.txt"
+    bad.write_text("not a calibration file\n")
+    assert calib_ndisp(str(bad)) is None and calib_ndisp(None) is None
+    assert calib_ndisp(str(tmp_path / "missing.txt")) is None

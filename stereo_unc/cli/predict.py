@@ -54,9 +54,10 @@ def predict(
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
     heap_ready = prefault_heap(prefault_bytes(left, weights, device))
     if pairs is None and (threads is None or threads > 1):  # the first pair's SGBM work on the idle core too
+        from stereo_unc.inference.early import calib_ndisp
         from stereo_unc.inference.early import start as start_early  # (stereo_unc.inference.early)
 
-        start_early(left, right, weights, max_disp, scale, threads)
+        start_early(left, right, weights, max_disp if max_disp is not None else calib_ndisp(calib), scale, threads)
     try:
         from stereo_unc.errors import StereoUncError
         from stereo_unc.inference import pairs as P

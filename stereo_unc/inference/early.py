@@ -19,7 +19,7 @@ from typing import Any
 import cv2
 
 from stereo_unc.inference.exposure import normalise_exposure
-from stereo_unc.inference.range import MIN_SIZE, estimate_range_ahead, range_levels
+from stereo_unc.inference.range import MIN_SIZE, estimate_range_ahead, range_levels, working_pair
 from stereo_unc.inference.sgbm import right_disparity_ahead, sgbm_ahead
 from stereo_unc.io.images import read_pair
 
@@ -35,6 +35,20 @@ def sgbm_prior_config(weights: str) -> dict[str, Any] | None:
         return None
     cfg = dict(record.config)
     return cfg if record.kind == "network" and cfg.get("prior") == "sgbm" else None
+
+
+def calib_ndisp(path: str | None) -> int | None:
+    """``ndisp`` of a Middlebury calib.txt (what ``predict --calib`` searches when ``--max-disp`` is not given), or
+    None: no file, no ndisp, or a file the main path will report on."""
+    if not path:
+        return None
+    try:
+        from stereo_unc.io.calib import read_calib
+
+        nd = read_calib(path).ndisp
+    except Exception:  # noqa: BLE001 - the main path reports a bad calib file
+        return None
+    return int(nd) if nd else None
 
 
 def start(left: str | None, right: str | None, weights: str, max_disp: int | None,
@@ -62,10 +76,7 @@ def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | 
         H, W = left.shape[:2]  # noqa: N806
         if left.ndim != 3 or left.shape[2] != 3 or min(H, W) < MIN_SIZE:
             return
-        if scale != 1.0:
-            w, h = max(MIN_SIZE, round(W * scale)), max(MIN_SIZE, round(H * scale))
-            left = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
-            right = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+        left, right = working_pair(left, right, scale)
         l0, r0 = left, right
         left, right, _ = normalise_exposure(left, right)
         sx = W / left.shape[1]

@@ -29,6 +29,7 @@ from stereo_unc.inference.range import (  # noqa: F401  (re-exported: the range 
     estimate_max_disp,
     estimate_range,
     search_range,
+    working_pair,
 )
 from stereo_unc.inference.sgbm import sgbm
 from stereo_unc.models import api
@@ -229,10 +230,7 @@ class Predictor:
         t_all = time.perf_counter()
         H, W = left.shape[:2]
         meta: dict[str, Any] = {"input_size": [W, H], "scale": scale}
-        if scale != 1.0:
-            w, h = max(MIN_SIZE, round(W * scale)), max(MIN_SIZE, round(H * scale))
-            left = cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA)
-            right = cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA)
+        left, right = working_pair(left, right, scale)
         h, w = left.shape[:2]
         sx = W / w
         t = time.perf_counter()

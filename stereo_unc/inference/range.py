@@ -15,6 +15,16 @@ from stereo_unc.inference.sgbm import num_disparities, sgbm
 MIN_SIZE = 32  # smallest height / width any model accepts
 
 
+def working_pair(left: np.ndarray, right: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pair at the working size of ``--scale`` (area-averaged, at least MIN_SIZE a side; ``scale`` 1: as is)."""
+    if scale == 1.0:
+        return left, right
+    H, W = left.shape[:2]  # noqa: N806
+    w, h = max(MIN_SIZE, round(W * scale)), max(MIN_SIZE, round(H * scale))
+    return (cv2.resize(left, (w, h), interpolation=cv2.INTER_AREA),
+            cv2.resize(right, (w, h), interpolation=cv2.INTER_AREA))
+
+
 #: the coarse pass never searches beyond this fraction of the image width (a match that far is rare in rectified
 #: pairs: KITTI <= 0.19 w, Middlebury <= 0.3 w; an estimate above it is treated as noise-driven)
 RANGE_WIDTH_FRACTION = 0.4
