@@ -167,7 +167,7 @@ def test_tiled_plan_allows_for_the_kept_heap(monkeypatch, tmp_path):
     """With freed blocks kept in the heap (the CLI), a band's estimate is raised by KEPT_HEAP_SLACK."""
     import cv2
 
-    from stereo_unc.cli import app
+    from stereo_unc import process
     from stereo_unc.inference import run
     from stereo_unc.inference.predictor import Predictor
 
@@ -179,9 +179,9 @@ def test_tiled_plan_allows_for_the_kept_heap(monkeypatch, tmp_path):
     monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)
     opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + run.WHOLE_IMAGE_BYTES * 100 * 1000)
                               / 2**30)
-    monkeypatch.setattr(app, "MALLOC_TUNING", {})
+    monkeypatch.setattr(process, "MALLOC_TUNING", {})
     plain = run.check_memory(p, img, opts)
-    monkeypatch.setattr(app, "MALLOC_TUNING", {"M_TRIM_THRESHOLD": -1})
+    monkeypatch.setattr(process, "MALLOC_TUNING", {"M_TRIM_THRESHOLD": -1})
     kept = run.check_memory(p, img, opts)
     assert plain is not None and kept is not None
     assert (plain.rows + 96) * 100 * 1000 <= 100 * 400 * 1000

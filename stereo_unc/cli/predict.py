@@ -49,7 +49,7 @@ def predict(
     """Predict disparity, aleatoric / epistemic uncertainty and the component map; write raw and coloured files."""
     t_cmd = time.perf_counter()
     startup = process_age()
-    from stereo_unc.cli.app import prefault_heap, settle_gc
+    from stereo_unc.process import prefault_heap, settle_gc
 
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
     heap_ready = prefault_heap(prefault_bytes(left, weights, device))
@@ -89,7 +89,7 @@ def predict(
         t = time.perf_counter()
         predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
         process["load"] = time.perf_counter() - t
-        settle_gc()  # imports and weights done (stereo_unc.cli.app.quiet_gc)
+        settle_gc()  # imports and weights done (stereo_unc.process.quiet_gc)
         heap_ready()  # before any pair is decoded: the first tensors reuse the paged-in heap
         show = sys.stderr.isatty() and json_path != "-"
         records = []
@@ -142,7 +142,7 @@ PREFAULT_MAX_BYTES = 900 << 20
 
 
 def prefault_bytes(left: str | None, weights: str, device: str) -> int:
-    """How much heap to page in ahead of the first prediction (stereo_unc.cli.app.prefault_heap): from the PNG
+    """How much heap to page in ahead of the first prediction (stereo_unc.process.prefault_heap): from the PNG
     header of ``left`` when it is one PNG file (0 for anything else, SGBM and other devices, and large images),
     at most :data:`PREFAULT_MAX_BYTES` and an eighth of the memory available now."""
     if not left or weights == "sgbm" or device != "cpu":

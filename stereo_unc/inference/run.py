@@ -200,7 +200,7 @@ def memory_limit(max_memory_gb: float | None = None, device: str = "cpu") -> tup
 #: tensors, the prior, the float64 blend accumulators and the outputs (measured 71: 2964x1988, default weights,
 #: bands of 656 + 2 x 192 rows, 3.18 GB peak against 2.76 GB for the band alone by benchmarks/memory_growth.py)
 WHOLE_IMAGE_BYTES = 96
-#: a band's estimate times this while freed blocks stay in the heap (stereo_unc.cli.app.tune_malloc): the bands
+#: a band's estimate times this while freed blocks stay in the heap (stereo_unc.process.tune_malloc): the bands
 #: then run on a heap whose holes do not always fit the next tensor. Measured at 2964x1988 with the default and
 #: 2 threads (benchmarks/predict_fullres.py): with 1.15, 3 bands of 672 rows (estimated 3.46 GB) peaked at 4.15 GB;
 #: with 1.3, 4 bands of 512 rows peak at 3.59-3.76 GB (4 runs; GB = 2^30 bytes here)
@@ -209,8 +209,8 @@ DEFAULT_MAX_MEMORY_GB = 4.0  # tiling target when neither --max-memory nor $STER
 
 
 def kept_heap() -> bool:
-    """Whether this process keeps freed blocks in the heap (the CLI's stereo_unc.cli.app.tune_malloc)."""
-    from stereo_unc.cli.app import MALLOC_TUNING
+    """Whether this process keeps freed blocks in the heap (stereo_unc.process.tune_malloc, which the CLI calls)."""
+    from stereo_unc.process import MALLOC_TUNING
 
     return bool(MALLOC_TUNING)
 
