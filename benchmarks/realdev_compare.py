@@ -1,7 +1,7 @@
 """Per-scene EPE against SGBM from saved benchmarks/realdev_eval.py runs: do new weights remove the worst cases?
 
     python benchmarks/realdev_compare.py --base RUN.json [RUN.json ...] --new RUN.json [--base-weights default]
-        [--new-weights NAME] [--md OUT.md]
+        [--new-weights NAME] [--md OUT.md [--overwrite]]
 
 ``--base`` runs hold the reference weights (``--base-weights``) and SGBM; ``--new`` holds the weights tried
 (``--new-weights``, default: the first that is not SGBM). Scenes are matched by (corruption, kind, name); for each
@@ -68,7 +68,10 @@ def main() -> None:
     ap.add_argument("--base-weights", default="default")
     ap.add_argument("--new-weights", default=None)
     ap.add_argument("--md", default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --md file")
     a = ap.parse_args()
+    if a.md and Path(a.md).exists() and not a.overwrite:
+        raise SystemExit(f"realdev_compare: {a.md} exists (use --overwrite to replace it)")
     base_rows = [r for p in a.base for r in json.loads(Path(p).read_text())["rows"]]
     new_rows = json.loads(Path(a.new).read_text())["rows"]
     new_w = a.new_weights or next(r["weights"] for r in new_rows if r["weights"] != "sgbm")
@@ -77,7 +80,7 @@ def main() -> None:
     if a.md:
         from stereo_unc.io.atomic import atomic_write_text
 
-        atomic_write_text(a.md, text, overwrite=True)
+        atomic_write_text(a.md, text, overwrite=a.overwrite)
 
 
 if __name__ == "__main__":

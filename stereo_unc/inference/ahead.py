@@ -15,7 +15,7 @@ import hashlib
 import threading
 from collections.abc import Callable, Hashable
 from concurrent.futures import Future
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -72,3 +72,20 @@ def clear() -> None:
     """Drop every filed result (waiting for none)."""
     with _LOCK:
         _SLOTS.clear()
+
+
+class Shared(Generic[T]):
+    """A pair function ``fn(left, right, *params)`` whose result can be computed ahead, under one key for both
+    sides: calling it takes the result filed for the same arrays and params (else computes it);
+    :meth:`ahead` computes it now and files it."""
+
+    def __init__(self, kind: str, fn: Callable[..., T]) -> None:
+        self.kind, self.fn = kind, fn
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, *params: Hashable) -> T:
+        early = recall(self.kind, (left, right), *params)
+        return early if early is not None else self.fn(left, right, *params)
+
+    def ahead(self, left: np.ndarray, right: np.ndarray, *params: Hashable) -> T | None:
+        return compute(key(self.kind, (left, right), *params), lambda: self.fn(left, right, *params))
+

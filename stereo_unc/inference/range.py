@@ -61,14 +61,13 @@ def estimate_range(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> Rang
     supported matches than ``RANGE_MIN_DENSITY`` of the pixels (or 100) the pass is not trusted: the range
     falls back to min(192, width / 4) and the estimate is marked as in doubt.
     """
-    early = ahead.recall("range", (left, right), int(cap))
-    return early if early is not None else _estimate_range(left, right, cap)
+    return _RANGE(left, right, int(cap))
 
 
 def estimate_range_ahead(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> RangeEstimate | None:
     """:func:`estimate_range` computed now and filed for a later call with the same arguments
     (stereo_unc.inference.ahead)."""
-    return ahead.compute(ahead.key("range", (left, right), int(cap)), lambda: _estimate_range(left, right, cap))
+    return _RANGE.ahead(left, right, int(cap))
 
 
 def _estimate_range(left: np.ndarray, right: np.ndarray, cap: int) -> RangeEstimate:
@@ -100,6 +99,9 @@ def _estimate_range(left: np.ndarray, right: np.ndarray, cap: int) -> RangeEstim
                              f"{RANGE_WIDTH_FRACTION:g} x width = {hi} px")
     return RangeEstimate(md, density, raw, False, f"coarse pass: 99.5th percentile of supported matches "
                          f"{raw:.1f} px x 1.15 + 8 ({100 * density:.1f} % supported)")
+
+
+_RANGE = ahead.Shared("range", _estimate_range)
 
 
 def estimate_max_disp(left: np.ndarray, right: np.ndarray, cap: int = 1024) -> int:

@@ -41,15 +41,12 @@ def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: boo
     """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32).
 
     A result computed ahead for the same pair and settings (stereo_unc.inference.ahead) is taken instead."""
-    nd = num_disparities(max_disp)
-    early = ahead.recall("sgbm", (left, right), nd, bool(pad_left))
-    return early if early is not None else _sgbm(left, right, nd, pad_left)
+    return _SGBM(left, right, num_disparities(max_disp), bool(pad_left))
 
 
 def sgbm_ahead(left: np.ndarray, right: np.ndarray, max_disp: int, pad_left: bool = False) -> SGBMResult | None:
     """:func:`sgbm` computed now and filed for a later call with the same arguments (stereo_unc.inference.ahead)."""
-    nd = num_disparities(max_disp)
-    return ahead.compute(ahead.key("sgbm", (left, right), nd, bool(pad_left)), lambda: _sgbm(left, right, nd, pad_left))
+    return _SGBM.ahead(left, right, num_disparities(max_disp), bool(pad_left))
 
 
 def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool) -> SGBMResult:
@@ -91,18 +88,19 @@ def right_disparity(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.nd
     run on the mirrored pair (``right`` mirrored as the reference, ``left`` mirrored as the target), mirrored
     back. ``right[y, x]`` then matches ``left[y, x + d_R(x)]``. Taken from stereo_unc.inference.ahead when it
     was computed ahead for this pair."""
-    nd = num_disparities(max_disp)
-    early = ahead.recall("sgbm_right", (left, right), nd)
-    return early if early is not None else _right_disparity(left, right, nd)
+    return _RIGHT(left, right, num_disparities(max_disp))
 
 
 def right_disparity_ahead(left: np.ndarray, right: np.ndarray, max_disp: int) -> np.ndarray | None:
     """:func:`right_disparity` computed now and filed for a later call with the same arguments."""
-    nd = num_disparities(max_disp)
-    return ahead.compute(ahead.key("sgbm_right", (left, right), nd), lambda: _right_disparity(left, right, nd))
+    return _RIGHT.ahead(left, right, num_disparities(max_disp))
 
 
 def _right_disparity(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
     lm = np.ascontiguousarray(right[:, ::-1])
     rm = np.ascontiguousarray(left[:, ::-1])
     return np.ascontiguousarray(sgbm_raw(lm, rm, nd)[:, ::-1])
+
+
+_SGBM = ahead.Shared("sgbm", _sgbm)
+_RIGHT = ahead.Shared("sgbm_right", _right_disparity)

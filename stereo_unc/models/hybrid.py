@@ -402,7 +402,7 @@ class HybridStereo(nn.Module):
                 # predictor upsamples them row chunk by row chunk into the moments (interpolate_rows)
                 if self.cfg.cue_blend:
                     wl = F.interpolate(cue_half[:, -1:], size=(h, w), mode="bilinear", align_corners=False)
-                    gamma = blend_disparity(self._blend_alt(left, right, d0, valid, prior_alt, max_disp), gamma, wl)
+                    gamma = self._blend(gamma, wl, left, right, d0, valid, prior_alt, max_disp)
                 return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_half": cue_half[:, : 4 * k]}
             if not torch.is_grad_enabled():
                 # inference: upsample [blend logit (or a spare channel), MoG-EL] as one map and write gamma into
@@ -411,15 +411,14 @@ class HybridStereo(nn.Module):
                 raw = F.interpolate(torch.cat([first, cue_half[:, : 4 * k]], 1), size=(h, w), mode="bilinear",
                                     align_corners=False)
                 if self.cfg.cue_blend:
-                    alt = self._blend_alt(left, right, d0, valid, prior_alt, max_disp)
-                    gamma = blend_disparity(alt, gamma, raw[:, :1].clone())
+                    gamma = self._blend(gamma, raw[:, :1].clone(), left, right, d0, valid, prior_alt, max_disp)
                 raw[:, :1] = gamma
                 mog = raw[:, 1:]
             else:
                 mog = F.interpolate(cue_half, size=(h, w), mode="bilinear", align_corners=False)
                 if self.cfg.cue_blend:
                     mog, wl = mog[:, :-1], mog[:, -1:]
-                    gamma = blend_disparity(self._blend_alt(left, right, d0, valid, prior_alt, max_disp), gamma, wl)
+                    gamma = self._blend(gamma, wl, left, right, d0, valid, prior_alt, max_disp)
         if raw is None:
             raw = torch.cat([gamma, mog], 1)
         if self.cfg.alpha_min != 1.0:
@@ -431,16 +430,19 @@ class HybridStereo(nn.Module):
         raw = raw.permute(0, 2, 3, 1)
         return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
-    def _blend_alt(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
-                   prior_alt: torch.Tensor | None, max_disp: int) -> torch.Tensor:
-        """The blend's other end ``a`` [N,1,H,W] (HybridConfig.cue_alt)."""
+    def _blend(self, gamma: torch.Tensor, logit: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
+               d0: torch.Tensor, valid: torch.Tensor, prior_alt: torch.Tensor | None, max_disp: int) -> torch.Tensor:
+        """The cue head's blend ``a + sigmoid(logit) (gamma - a)`` with its other end ``a`` [N,1,H,W] as
+        HybridConfig.cue_alt says."""
         if self.cfg.cue_alt == "kept":
-            return kept_prior_fill(d0, valid)
-        if self.cfg.cue_alt != "comparator":
+            alt = kept_prior_fill(d0, valid)
+        elif self.cfg.cue_alt == "comparator":
+            if prior_alt is None:
+                prior_alt = sgbm_prior(left, right, max_disp, HybridConfig())[0]  # unpadded SGBM, devkit-filled
+            alt = prior_alt.to(d0.dtype)
+        else:
             raise ValueError(f"cue_alt must be 'kept' or 'comparator', got {self.cfg.cue_alt!r}")
-        if prior_alt is None:
-            prior_alt = sgbm_prior(left, right, max_disp, HybridConfig())[0]  # unpadded SGBM, devkit-filled
-        return prior_alt.to(d0.dtype)
+        return blend_disparity(alt, gamma, logit)
 
     def _cue_mog(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
                  gamma: torch.Tensor, mog: torch.Tensor, at_gamma: torch.Tensor, prior_right: torch.Tensor | None,
