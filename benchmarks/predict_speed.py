@@ -2,6 +2,7 @@
 
     python benchmarks/predict_speed.py [--weights default] [--threads 2] [--repeats 5]            # warm
     python benchmarks/predict_speed.py --cold [--repeats 5] [--reference DIR]                   # cold
+    python benchmarks/predict_speed.py --cold --runtime lite --reference-runtime torch --out R.json  # lite vs torch
 
 Warm: the bundled scikit-image Motorcycle pair cropped to 741x497, one warm-up call, then ``--repeats`` calls of
 ``Predictor.predict`` in one process; median and p90 of each stage (range estimate, SGBM, network, moments) and of
@@ -18,8 +19,11 @@ teardown). ``--reference DIR`` also runs the code in DIR (a directory holding a 
 ref, ...) so that machine load affects both alike; ``--current DIR`` runs another tree as the current code. A
 reference without the ``startup`` / ``imports`` / ``load`` records gets them as one figure with ``exit``. Child CPU
 time (user / sys), minor page faults and peak RSS come from ``wait4``. Writes
-benchmarks/results/predict_speed_cold.json. With ``--warm-too`` the warm numbers of both are measured too (child
-processes per variant, interleaved).
+benchmarks/results/predict_speed_cold.json. ``--runtime R`` passes ``predict --runtime R`` to the current code and
+``--reference-runtime R`` runs the reference (the current tree unless ``--reference`` is given) with it, so
+``--runtime lite --reference-runtime torch`` compares the torch-free runtime with the torch one, interleaved (the
+stage breakdown comes from each run's sidecar, which both runtimes write alike). With ``--warm-too`` the warm numbers
+of both are measured too (child processes per variant, interleaved; the torch predictor's).
 """
 
 from __future__ import annotations
@@ -139,10 +143,11 @@ def _run_child(cmd: list[str], env: dict[str, str]) -> tuple[float, int, Any, st
 
 
 def _cold_once(tree: str | None, left: Path, right: Path, tmp: Path, threads: int | None,
-               weights: str) -> dict[str, Any]:
+               weights: str, runtime: str | None = None) -> dict[str, Any]:
     out, rec_path = tmp / "out", tmp / "rec.json"
     cmd = [*_cli(), "predict", str(left), str(right), "-o", str(out), "--overwrite", "--weights", weights,
-           *(["--threads", str(threads)] if threads else []), "--json", str(rec_path)]
+           *(["--threads", str(threads)] if threads else []), *(["--runtime", runtime] if runtime else []),
+           "--json", str(rec_path)]
     rec_path.unlink(missing_ok=True)
     wall, rc, ru, err = _run_child(cmd, _child_env(tree))
     if rc != 0:
@@ -159,7 +164,8 @@ def _cold_once(tree: str | None, left: Path, right: Path, tmp: Path, threads: in
     else:  # a reference from before these records: start-up, imports and the weights load as one figure
         stages["startup+imports+load+exit"] = wall - inside
     return {"wall_s": wall, "user_s": ru.ru_utime, "sys_s": ru.ru_stime, "minflt": ru.ru_minflt,
-            "peak_rss_mb": ru.ru_maxrss / 1024, "stages_s": stages, "weights": rec.get("weights", {}).get("name")}
+            "peak_rss_mb": ru.ru_maxrss / 1024, "stages_s": stages, "weights": rec.get("weights", {}).get("name"),
+            "runtime": rec.get("weights", {}).get("runtime")}
 
 
 def _median_table(runs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -186,19 +192,23 @@ def _fmt_row(name: str, values: list[str]) -> str:
 
 
 def cold(a: argparse.Namespace) -> None:
-    variants = ([("reference", a.reference)] if a.reference else []) + [("current", a.current)]
-    runs: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in variants}
-    warm: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in variants}
+    # (name, tree, --runtime): the reference is another tree (--reference) and / or another runtime
+    # (--reference-runtime, e.g. torch against --runtime lite) of the same code
+    ref_tree = a.reference if a.reference else (a.current if a.reference_runtime else None)
+    variants = ([("reference", ref_tree, a.reference_runtime)] if a.reference or a.reference_runtime else []) + \
+        [("current", a.current, a.runtime)]
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name, _, _ in variants}
+    warm: dict[str, list[dict[str, Any]]] = {name: [] for name, _, _ in variants}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         left, right, what = _pair(tmp)
         for i in range(a.repeats):
-            for name, tree in variants:  # interleaved: ref, current, ref, current, ...
-                runs[name].append(_cold_once(tree, left, right, tmp, a.threads, a.weights))
+            for name, tree, rt in variants:  # interleaved: ref, current, ref, current, ...
+                runs[name].append(_cold_once(tree, left, right, tmp, a.threads, a.weights, rt))
                 print(f"  {name:9s} run {i + 1}: {runs[name][-1]['wall_s']:.2f} s", file=sys.stderr)
         if a.warm_too:
             for _ in range(max(1, a.warm_blocks)):
-                for name, tree in variants:
+                for name, tree, _ in variants:  # the warm numbers are the torch predictor's
                     warm[name].append(_warm_child(tree, a.weights, a.threads or 2, a.repeats))
     shown = [Path(_cli()[0]).name, "predict", "L", "R", "-o", "TMP", "--overwrite",
              *(["--threads", str(a.threads)] if a.threads else [])]
@@ -207,9 +217,9 @@ def cold(a: argparse.Namespace) -> None:
                            "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                            "load_average": os.getloadavg(), "target_cold_s": TARGET_COLD_S,
                            "note": "variants interleaved run by run; medians over repeats"}
-    for name, tree in variants:
-        res[name] = {"tree": str(Path(tree).resolve()) if tree else str(ROOT), **_median_table(runs[name]),
-                     "runs": runs[name]}
+    for name, tree, rt in variants:
+        res[name] = {"tree": str(Path(tree).resolve()) if tree else str(ROOT), "runtime_option": rt,
+                     "runtime": runs[name][-1].get("runtime"), **_median_table(runs[name]), "runs": runs[name]}
         if warm[name]:
             res[name]["warm"] = {"network_s_median": statistics.median(w["stages_s"]["network"]["median"]
                                                                         for w in warm[name]),
@@ -221,10 +231,11 @@ def cold(a: argparse.Namespace) -> None:
     from stereo_unc.io.atomic import atomic_write_text
 
     atomic_write_text(Path(a.out), json.dumps(res, indent=2) + "\n", overwrite=True)
-    names = [n for n, _ in variants]
+    names = [n for n, _, _ in variants]
     print(f"cold stereo-unc predict, {what}, median of {a.repeats} fresh processes (load avg "
           f"{res['load_average'][0]:.1f})")
     print(_fmt_row("", names))
+    print(_fmt_row("runtime", [str(res[n]["runtime"]) for n in names]))
     for k in ("wall_s", "user_s", "sys_s", "minflt", "peak_rss_mb"):
         print(_fmt_row(k, [f"{res[n][k + '_median']:.3f}" if k != "minflt" else f"{res[n][k + '_median']:.0f}"
                            for n in names]))
@@ -249,6 +260,10 @@ def main() -> None:
     ap.add_argument("--cold", action="store_true", help="fresh process per repeat (see the module docstring)")
     ap.add_argument("--reference", default=None, help="with --cold: a tree holding the reference stereo_unc")
     ap.add_argument("--current", default=None, help="with --cold: run this tree instead of the installed code")
+    ap.add_argument("--runtime", default=None, help="with --cold: predict --runtime for the current code (auto, torch, "
+                    "lite; default: not passed)")
+    ap.add_argument("--reference-runtime", default=None, help="with --cold: also run the reference with this --runtime "
+                    "(the current tree unless --reference is given), e.g. --runtime lite --reference-runtime torch")
     ap.add_argument("--warm-too", action="store_true", help="with --cold: also the warm numbers of each variant")
     ap.add_argument("--warm-blocks", type=int, default=2, help="with --warm-too: child processes per variant")
     ap.add_argument("--baseline", default=None, help="warm: also these weights, interleaved in one process, and "

@@ -22,6 +22,9 @@ def predict(
     weights: str = typer.Option("default", "--weights", help="Weights: a registered name, a checkpoint path, "
                                 "or 'sgbm' (classical comparator)."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda or auto."),
+    runtime: str = typer.Option("auto", "--runtime", help="auto, torch or lite: lite runs weights whose record has "
+                                "ONNX graphs (the default) with numpy + OpenCV, without importing torch; auto "
+                                "takes it on --device cpu without --amp or --batch > 1."),
     threads: int = typer.Option(None, "--threads", help="CPU threads for torch and OpenCV."),
     downsample: int = typer.Option(None, "--downsample", help="STTR attention stride (STTR weights only)."),
     scale: float = typer.Option(1.0, "--scale", help="Run at this fraction of the size, upscale the result."),
@@ -61,8 +64,14 @@ def predict(
     try:
         from stereo_unc.errors import StereoUncError
         from stereo_unc.inference import pairs as P
-        from stereo_unc.inference.predictor import Predictor
         from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
+        from stereo_unc.lite.select import choose_runtime
+
+        chosen = choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
+        if chosen == "lite":  # numpy + OpenCV only: torch is never imported (stereo_unc.lite)
+            from stereo_unc.lite.predictor import LitePredictor as Predictor
+        else:
+            from stereo_unc.inference.predictor import Predictor  # type: ignore[assignment]
 
         process: dict[str, float] = {} if startup is None else {"startup": startup}
         process["imports"] = time.perf_counter() - t_cmd

@@ -83,9 +83,11 @@ def show_cmd(name: str = typer.Argument(..., help="Weights record name (or 'defa
 
 @weights_app.command("verify")
 def verify_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) -> None:
-    """Check every installed network record's file against its sha256 (a mismatch is an error); records whose file
-    is not installed are skipped with a note."""
+    """Check every installed network record's file against its sha256 (a mismatch is an error), and the lite
+    runtime's ONNX graphs of records that list them ([lite]); records whose file is not installed are skipped with a
+    note."""
     from stereo_unc.errors import WeightsError
+    from stereo_unc.lite.graphs import lite_spec, verify_graphs
     from stereo_unc.weights import records, verify
 
     results, bad = [], []
@@ -97,7 +99,11 @@ def verify_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) ->
             results.append({"name": r.name, "ok": None, "skipped": "not installed", "file": r.file})
             continue
         try:
-            results.append({"name": r.name, "ok": True, "sha256": verify(r), "path": str(p)})
+            row = {"name": r.name, "ok": True, "sha256": verify(r), "path": str(p)}
+            spec = lite_spec(r)
+            if spec is not None:
+                row["lite"] = {k: str(v) for k, v in verify_graphs(r, spec).items()}
+            results.append(row)
         except WeightsError as e:
             results.append({"name": r.name, "ok": False, "error": str(e), "path": str(p)})
             bad.append(str(e))
@@ -107,7 +113,8 @@ def verify_cmd(json_path: str = typer.Option(None, "--json", help=JSON_HELP)) ->
             if x["ok"] is None:
                 console.print(f"--  {x['name']} (not installed: skipped)", markup=False)
             else:
-                console.print(f"{'ok ' if x['ok'] else 'BAD'} {x['name']}", markup=False)
+                lite = " (+ lite graphs)" if x.get("lite") else ""
+                console.print(f"{'ok ' if x['ok'] else 'BAD'} {x['name']}{lite}", markup=False)
     if bad:
         raise WeightsError(bad[0])
 

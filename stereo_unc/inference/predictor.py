@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -19,7 +18,14 @@ import torch
 import torch.nn.functional as F
 
 from stereo_unc import mogel
-from stereo_unc.errors import InvalidInputError, OptionError
+from stereo_unc.errors import OptionError
+from stereo_unc.inference.prediction import (  # noqa: F401  (re-exported: their old home)
+    Prediction,
+    _keep_in_range,
+    _summary,
+    _upscale,
+    check_pair,
+)
 from stereo_unc.inference.range import (  # noqa: F401  (re-exported: the range estimate's old home)
     MIN_SIZE,
     RANGE_MIN_CONTRAST,
@@ -36,32 +42,6 @@ from stereo_unc.models import api
 from stereo_unc.models.hybrid import prior_tensors
 from stereo_unc.models.layout import use_channels_last
 from stereo_unc.weights import LoadedWeights, load_weights
-
-
-@dataclass
-class Prediction:
-    """Per-pixel outputs at the input resolution (float32 unless noted) and metadata.
-
-    ``aleatoric`` / ``epistemic``: the per-pixel responsibility-weighted variances of stereo_unc.mogel.moments
-    (px^2); ``components``: argmax_k p_k (int16); ``occlusion``: probability in [0, 1]. Maps a model cannot
-    produce are None (e.g. SGBM has no uncertainty; the hybrid models predict no occlusion).
-    ``params``: the MoG-EL parameters (torch, CPU) when asked for with ``keep_params=True``.
-    """
-
-    disparity: np.ndarray
-    aleatoric: np.ndarray | None = None
-    epistemic: np.ndarray | None = None
-    components: np.ndarray | None = None
-    occlusion: np.ndarray | None = None
-    valid: np.ndarray | None = None
-    meta: dict[str, Any] = field(default_factory=dict)
-    params: mogel.MoGParams | None = None
-
-    @property
-    def total(self) -> np.ndarray | None:
-        if self.aleatoric is None or self.epistemic is None:
-            return None
-        return self.aleatoric + self.epistemic
 
 
 def to_tensor(img: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -176,20 +156,11 @@ class Predictor:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
                 "family": self.family, "K": self.K, "device": str(self.device),
                 **({"calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power}
-                   if self.K else {}), **self.loaded.info}
+                   if self.K else {}), **self.loaded.info, "runtime": "torch"}
 
-    def _check(self, left: np.ndarray, right: np.ndarray) -> None:
-        for name, a in (("left", left), ("right", right)):
-            if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
-                raise InvalidInputError(f"{name} image must be uint8 [H,W,3], got {a.dtype} {a.shape}")
-        if left.shape != right.shape:
-            from stereo_unc.errors import SizeMismatchError
-
-            raise SizeMismatchError(f"left {left.shape[1]}x{left.shape[0]} and right "
-                                    f"{right.shape[1]}x{right.shape[0]} differ in size")
-        h, w = left.shape[:2]
-        if h < MIN_SIZE or w < MIN_SIZE:
-            raise InvalidInputError(f"image {w}x{h} is too small: at least {MIN_SIZE}x{MIN_SIZE} pixels needed")
+    @staticmethod
+    def _check(left: np.ndarray, right: np.ndarray) -> None:
+        check_pair(left, right)
 
     def forward(self, left_t: torch.Tensor, right_t: torch.Tensor, max_disp: int,
                 prior: tuple[torch.Tensor, ...] | None = None) -> dict[str, torch.Tensor]:
@@ -470,47 +441,3 @@ class Predictor:
                                 if getattr(pred, k) is not None]
         pred.meta["notes"] = notes
         return pred
-
-
-def _keep_in_range(pred: Prediction, md: int, doubt: bool) -> None:
-    """Outputs never leave the searched range [0, md]: larger disparities are clamped to md, and there (and, when
-    the range itself is in doubt, wherever the answer lies in the top eighth of the range) the epistemic
-    variance is raised to at least ``(excess + md / 8)^2``, so those pixels show as uncertain. Recorded in
-    ``meta["range_guard"]``."""
-    d = pred.disparity
-    over = d > md
-    near = (d > 0.875 * md) if doubt else np.zeros_like(over)
-    flag = over | near
-    pred.meta["range_guard"] = {"clamped_pixels": int(over.sum()), "flagged_pixels": int(flag.sum()),
-                                "max_disp": md}
-    if not flag.any():
-        return
-    excess = np.maximum(d - md, 0.0)
-    pred.disparity = np.minimum(d, np.float32(md)).astype(np.float32)
-    if pred.epistemic is not None:
-        floor = ((excess + md / 8.0) ** 2).astype(np.float32)
-        pred.epistemic = np.where(flag, np.maximum(pred.epistemic, floor), pred.epistemic).astype(np.float32)
-
-
-def _summary(band_sums: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-    """The paper's image-level summary (Eqs. estimate_pik, epistemic) pooled over all pixels of all bands:
-    pi_k = mean_i p_ik; epistemic_image = sum_k pi_k mean_i(beta_ik / (nu_ik (alpha_ik - 1))); likewise aleatoric."""
-    tot = {k: sum(b[k] for b in band_sums) for k in band_sums[0]}
-    n = float(tot["n"][0])
-    pi, epi_k, ale_k = tot["p"] / n, tot["epi_k"] / n, tot["ale_k"] / n
-    return {"pi": [round(float(v), 5) for v in pi], "epistemic_image": float((pi * epi_k).sum()),
-            "aleatoric_image": float((pi * ale_k).sum()), "responsibility_entropy": float(tot["ent"][0] / n)}
-
-
-def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
-    """Bring a reduced-scale prediction back to the input size: disparities x sx, variances x sx^2."""
-    def up(a: np.ndarray | None, interp: int = cv2.INTER_LINEAR) -> np.ndarray | None:
-        return None if a is None else cv2.resize(a, (W, H), interpolation=interp)
-
-    out = Prediction(disparity=up(pred.disparity) * sx, meta=pred.meta)
-    out.aleatoric = None if pred.aleatoric is None else up(pred.aleatoric) * sx * sx
-    out.epistemic = None if pred.epistemic is None else up(pred.epistemic) * sx * sx
-    out.components = None if pred.components is None else up(pred.components, cv2.INTER_NEAREST)
-    out.occlusion = up(pred.occlusion)
-    out.valid = None if pred.valid is None else up(pred.valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
-    return out

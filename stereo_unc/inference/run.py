@@ -11,17 +11,22 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from stereo_unc import __version__
 from stereo_unc.errors import InvalidInputError, OptionError, ResourceError, SizeMismatchError, StereoUncError
-from stereo_unc.inference.predictor import MIN_SIZE, Prediction, Predictor
+from stereo_unc.inference.prediction import Prediction
+from stereo_unc.inference.range import MIN_SIZE
 from stereo_unc.inference.tiling import TilePlan
 from stereo_unc.io.calib import Calib, read_calib
 from stereo_unc.io.images import read_pair
 from stereo_unc.io.writers import PairOutputs, outputs_complete, plan_outputs, sidecar_path, write_pair_outputs
+
+if TYPE_CHECKING:  # torch is imported by the torch predictor only: the lite runtime (stereo_unc.lite) runs without it
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.lite.predictor import LitePredictor
 
 MEMORY_ENV = "STEREO_UNC_MAX_MEMORY_GB"
 
@@ -81,9 +86,13 @@ def check_sizes(pairs: list[tuple[Path, Path]]) -> None:
 
 #: bytes per pixel of a cue-head hybrid's untiled prediction, images and outputs included (estimate_memory)
 CUE_HYBRID_BYTES = 900
+#: the same for the lite runtime (stereo_unc.lite): cv2.dnn keeps each graph's layer outputs (about 450 B/px for each
+#: U-Net) and the numpy forward holds full-size maps. Measured (benchmarks-style, fresh process, max_disp 128, peak
+#: ru_maxrss over the loaded predictor): 2.13 KB/px at 741x500, 1.94 KB/px at 1482x1000
+LITE_HYBRID_BYTES = 2200
 
 
-def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int | None = None,
+def estimate_memory(predictor: Predictor | LitePredictor, width: int, height: int, max_disp: int | None = None,
                     scale: float = 1.0) -> int:
     """Approximate peak memory (bytes) of ``predictor.predict`` on a ``width`` x ``height`` pair.
 
@@ -124,6 +133,8 @@ def estimate_memory(predictor: Predictor, width: int, height: int, max_disp: int
         width_c = int(getattr(cfg, "width", 16))
         k = int(getattr(cfg, "K", 20))
         total += 16 * d * w
+        if getattr(predictor, "runtime", "torch") == "lite":
+            return int(total + (LITE_HYBRID_BYTES - 4 * 40) * px)
         if getattr(cfg, "cue_head", False):
             # measured as a whole (MoG-EL maps from the 1/2-resolution head in row chunks, census bits and
             # refinement inputs freed once read): 0.80 KB per pixel in all, estimate 0.9
@@ -215,7 +226,7 @@ def kept_heap() -> bool:
     return bool(MALLOC_TUNING)
 
 
-def check_memory(predictor: Predictor, left_path: Path, opts: PredictOptions) -> TilePlan | None:
+def check_memory(predictor: Predictor | LitePredictor, left_path: Path, opts: PredictOptions) -> TilePlan | None:
     """Decide how to fit a pair in memory, from the image header only (a huge image is never decoded first).
 
     Returns None when the whole image fits, else the band height for tiling (stereo_unc.inference.tiling);
@@ -325,7 +336,7 @@ def _depth(disp: np.ndarray, opts: PredictOptions, shape: tuple[int, int]) -> tu
     return None, None
 
 
-def load_pair(predictor: Predictor, left_path: Path, right_path: Path,
+def load_pair(predictor: Predictor | LitePredictor, left_path: Path, right_path: Path,
               opts: PredictOptions) -> tuple[np.ndarray, np.ndarray, TilePlan | None, float]:
     """Memory plan (from the header), decode, size check: (left, right, tile plan, seconds)."""
     t0 = time.perf_counter()
@@ -337,7 +348,7 @@ def load_pair(predictor: Predictor, left_path: Path, right_path: Path,
     return left, right, tile, time.perf_counter() - t0
 
 
-def predict_one(predictor: Predictor, left_path: Path, right_path: Path, stem: str,
+def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_path: Path, stem: str,
                 opts: PredictOptions, done: tuple[np.ndarray, np.ndarray, Prediction, float] | None = None
                 ) -> dict[str, Any]:
     """Predict one pair and write its outputs; returns the sidecar record. ``done``: (left, right, prediction,
@@ -403,7 +414,8 @@ def _range(a: np.ndarray) -> list[float] | None:
     return [float(f.min()), float(f.max())] if f.size else None
 
 
-def predict_pairs(predictor: Predictor, pairs: list[tuple[Path, Path]], stems: list[str], opts: PredictOptions,
+def predict_pairs(predictor: Predictor | LitePredictor, pairs: list[tuple[Path, Path]], stems: list[str],
+                  opts: PredictOptions,
                   on_done: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
     """Run every pair; a failing pair is recorded and the rest go on (unless ``fail_fast``)."""
     if opts.overwrite and opts.skip_existing:
@@ -432,7 +444,7 @@ def _failed(lp: Path, rp: Path, e: BaseException) -> dict[str, Any]:
             "exit_code": getattr(e, "exit_code", 1)}
 
 
-def _predict_chunk(predictor: Predictor, chunk: list[tuple[tuple[Path, Path], str]],
+def _predict_chunk(predictor: Predictor | LitePredictor, chunk: list[tuple[tuple[Path, Path], str]],
                    opts: PredictOptions) -> list[dict[str, Any]]:
     """One ``--batch`` worth of pairs: same-size, untiled pairs share one network pass; a failing pair is
     recorded and the others go on (unless ``fail_fast``)."""

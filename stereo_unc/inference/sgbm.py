@@ -61,6 +61,19 @@ def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool) -> SGBMR
     return SGBMResult(raw=raw, valid=np.isfinite(raw), disparity=filled)
 
 
+def model_prior(left: np.ndarray, right: np.ndarray, max_disp: int, sgbm_pad: bool = False,
+                pad_untrusted: bool = False) -> SGBMResult:
+    """The SGBM prior of an SGBM-prior model (stereo_unc.models.hybrid.classical_prior, which calls this; no torch
+    needed): :func:`sgbm` with ``pad_left=sgbm_pad``, and with ``pad_untrusted`` the padded band's matches (the
+    leftmost numDisparities columns) kept in ``disparity`` but not ``valid``."""
+    res = sgbm(left, right, max_disp, pad_left=sgbm_pad)
+    if sgbm_pad and pad_untrusted:
+        valid = res.valid.copy()
+        valid[:, : num_disparities(max_disp)] = False
+        res = SGBMResult(raw=res.raw, valid=valid, disparity=res.disparity)
+    return res
+
+
 def sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
     """OpenCV's disparity with ``nd`` levels, invalid (and zero) pixels as NaN, float32."""
     bs = BLOCK_SIZE

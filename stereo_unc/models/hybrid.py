@@ -560,14 +560,9 @@ def _border_inputs(d0: torch.Tensor, nb: tuple[torch.Tensor, ...]) -> torch.Tens
 def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_disp: int) -> SGBMResult:
     """The SGBM prior of an SGBM-prior model for one uint8 RGB pair (``cfg.pad_untrusted``: the padded band's
     matches stay in ``disparity`` but are not ``valid``)."""
-    from stereo_unc.inference.sgbm import SGBMResult, num_disparities, sgbm
+    from stereo_unc.inference.sgbm import model_prior
 
-    res = sgbm(left, right, max_disp, pad_left=cfg.sgbm_pad)
-    if cfg.sgbm_pad and cfg.pad_untrusted:
-        valid = res.valid.copy()
-        valid[:, : num_disparities(max_disp)] = False
-        res = SGBMResult(raw=res.raw, valid=valid, disparity=res.disparity)
-    return res
+    return model_prior(left, right, max_disp, sgbm_pad=cfg.sgbm_pad, pad_untrusted=cfg.pad_untrusted)
 
 
 def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,

@@ -1,0 +1,203 @@
+"""``python -m stereo_unc.lite.export [--weights NAME]``: the lite runtime's ONNX graphs from a record's .pt.
+
+Exports the three conv stacks of a cue-head HybridStereo (the refinement U-Net's residual, the uncertainty U-Net's
+1/2-resolution MoG-EL output, the cue head after its 2x2 pooling) with ``torch.onnx.export(dynamo=False,
+opset_version=17)`` and dynamic height / width, writes them next to the record's .pt (``NAME.refine.onnx``, ...)
+and writes the record's ``[lite]`` table (files, sha256, sizes, the .pt's sha256 and the model's whole config) into
+its weights_spec/ file. Deterministic: the same .pt gives the same bytes. Needs torch and onnx (the ``export``
+extra); the runtime itself needs neither.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+from stereo_unc.errors import StereoUncError, WeightsError
+from stereo_unc.lite.graphs import GRAPHS
+
+OPSET = 17
+#: the dummy input sizes traced (any size runs: height and width are dynamic)
+_TRACE_HW = {"refine": (64, 96), "unc": (64, 96), "cue": (33, 47)}
+
+
+def _wrappers(model: Any) -> dict[str, tuple[Any, int]]:
+    """The three conv stacks as modules of one input each, with their input channel counts."""
+    import torch
+    import torch.nn.functional as F  # noqa: N812
+
+    class Refine(torch.nn.Module):
+        """RefineUNet(x)[0]: the residual [1,1,H,W] (H, W multiples of 2^levels)."""
+
+        def __init__(self, u: torch.nn.Module) -> None:
+            super().__init__()
+            self.u = u
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.u(x)[0]
+
+    class Unc(torch.nn.Module):
+        """RefineUNet(x, mog_full=False)[1]: MoG-EL raw parameters at 1/2 resolution [1,4K,H/2,W/2]."""
+
+        def __init__(self, u: torch.nn.Module) -> None:
+            super().__init__()
+            self.u = u
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return self.u(x, mog_full=False)[1]
+
+    class Cue(torch.nn.Module):
+        """CueHead.half after its 2x2 average pooling (done by the runtime): [1,4K(+1),h,w] from pooled cues."""
+
+        def __init__(self, c: torch.nn.Module) -> None:
+            super().__init__()
+            self.c = c
+
+        def forward(self, pooled: torch.Tensor) -> torch.Tensor:
+            c = self.c
+            f1 = c.l1(pooled)
+            f2 = c.l2(f1)
+            f3 = c.l3(f2)
+            size = f1.shape[-2:]
+            up = [F.interpolate(f, size=size, mode="bilinear", align_corners=False) for f in (f2, f3)]
+            return c.net(torch.cat([f1, *up], 1))
+
+    return {"refine": (Refine(model.refine), model.refine.in_channels),
+            "unc": (Unc(model.unc), model.unc.in_channels),
+            "cue": (Cue(model.cue), model.cue.l1[0].in_channels)}
+
+
+def export_graphs(model: Any) -> dict[str, bytes]:
+    """The ONNX bytes of each conv stack of ``model`` (a cue-head HybridStereo in NCHW layout)."""
+    import torch
+
+    from stereo_unc.lite.model import check_supported
+
+    check_supported(model.cfg.to_dict())
+    out: dict[str, bytes] = {}
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name, (net, cin) in _wrappers(model.eval()).items():
+            x = torch.zeros(1, cin, *_TRACE_HW[name])
+            buf = io.BytesIO()
+            torch.onnx.export(net.eval(), (x,), buf, dynamo=False, opset_version=OPSET, input_names=["x"],
+                              output_names=["y"], dynamic_axes={"x": {2: "h", 3: "w"}, "y": {2: "oh", 3: "ow"}})
+            out[name] = buf.getvalue()
+    return out
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise WeightsError(f"config value {v!r} cannot be written to the record")
+
+
+def lite_table(source_sha256: str, files: dict[str, tuple[str, str, int]], config: dict[str, Any]) -> str:
+    """The ``[lite]`` table (and ``[lite.config]``) as TOML text."""
+    lines = ["[lite]",
+             "# the torch-free runtime (stereo_unc.lite, predict --runtime lite): the conv stacks as ONNX graphs for",
+             "# cv2.dnn, written by python -m stereo_unc.lite.export from the file whose sha256 is source_sha256",
+             f'source_sha256 = "{source_sha256}"', f"opset = {OPSET}"]
+    for name in GRAPHS:
+        f, sha, size = files[name]
+        lines.append(f'{name} = {{ file = "{f}", sha256 = "{sha}", size_bytes = {size} }}')
+    lines += ["", "[lite.config]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in config.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def replace_lite_table(text: str, table: str) -> str:
+    """``text`` (a record's TOML) with its ``[lite]`` / ``[lite.*]`` tables removed and ``table`` appended."""
+    keep: list[str] = []
+    inside = False
+    for line in text.splitlines():
+        s = line.strip()
+        if s.startswith("["):
+            head = s.strip("[]").strip()
+            inside = head == "lite" or head.startswith("lite.")
+        if not inside:
+            keep.append(line)
+    while keep and (not keep[-1].strip() or keep[-1].lstrip().startswith("# the torch-free runtime")):
+        keep.pop()
+    return "\n".join(keep) + "\n\n" + table
+
+
+def _record_file(name: str) -> Path:
+    import tomllib
+
+    from stereo_unc.weights import SPEC_DIR
+
+    for p in sorted(SPEC_DIR.glob("*.toml")):
+        if tomllib.loads(p.read_text(encoding="utf-8")).get("name") == name:
+            return p
+    raise WeightsError(f"no weights record file for {name!r} in {SPEC_DIR}")
+
+
+def export(weights: str = "default", write_record: bool = True) -> dict[str, Any]:
+    """Export the graphs of record ``weights`` next to its file and (``write_record``) write its ``[lite]`` table;
+    returns what was written."""
+    import tomllib
+
+    from stereo_unc.io.atomic import atomic_write_bytes, atomic_write_text
+    from stereo_unc.weights import get_record, load_weights
+
+    rec = get_record(weights)
+    if rec.kind != "network":
+        raise WeightsError(f"{rec.name}: classical weights have no network to export")
+    loaded = load_weights(rec.name)  # verifies the .pt against the record
+    assert rec.installed_path is not None
+    folder = rec.installed_path.parent
+    stem = Path(rec.file).stem
+    graphs = export_graphs(loaded.model)
+    files: dict[str, tuple[str, str, int]] = {}
+    for name, data in graphs.items():
+        f = f"{stem}.{name}.onnx"
+        atomic_write_bytes(folder / f, data, overwrite=True)
+        files[name] = (f, hashlib.sha256(data).hexdigest(), len(data))
+    config = loaded.model.cfg.to_dict()
+    table = lite_table(loaded.sha256, files, config)
+    tomllib.loads(table)  # the table must parse
+    out: dict[str, Any] = {"record": rec.name, "folder": str(folder), "files": files, "table": table}
+    if write_record:
+        path = _record_file(rec.name)
+        text = replace_lite_table(path.read_text(encoding="utf-8"), table)
+        tomllib.loads(text)
+        atomic_write_text(path, text, overwrite=True)
+        out["record_file"] = str(path)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m stereo_unc.lite.export", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default="default", help="weights record name (default: the default)")
+    ap.add_argument("--no-record", action="store_true", help="write the graphs only; print the [lite] table")
+    a = ap.parse_args(argv)
+    try:
+        res = export(a.weights, write_record=not a.no_record)
+    except StereoUncError as e:
+        print(f"stereo-unc lite export: error: {e}", file=sys.stderr)
+        raise SystemExit(e.exit_code) from None
+    for name, (f, sha, size) in res["files"].items():
+        print(f"{name:7s} {Path(res['folder']) / f}  {size} bytes  sha256 {sha}")
+    if "record_file" in res:
+        print(f"[lite] table written to {res['record_file']}")
+    else:
+        print(res["table"], end="")
+
+
+if __name__ == "__main__":
+    main()

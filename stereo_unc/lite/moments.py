@@ -1,0 +1,181 @@
+"""MoG-EL per-pixel moments of raw head outputs, in numpy (no torch).
+
+Mirrors stereo_unc.mogel.pixel_moments (the activations of ``from_parts`` with the alpha floor, the calibration
+of ``rescale``), stereo_unc.models.hybrid.branch_log_variance and the predictor's row-chunked moment maps with the
+sums of its image-level summary (stereo_unc.inference.predictor.Predictor._moment_maps). Raw outputs are
+channel-first ``[4K, ...]``: ``[logits_1..K, nu_raw_1..K, alpha_raw_1..K, beta_raw_1..K]``.
+
+``calibration_tail`` (``t``, 1 = none; read with ``getattr(cfg, "calibration_tail", 1.0)``): after the calibration,
+each component's ``alpha -> t alpha`` and ``beta -> t beta`` (Student-t degrees of freedom times ``t``, the same
+scale).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from stereo_unc.errors import OptionError
+from stereo_unc.lite.parallel import map_chunks
+
+#: stereo_unc.mogel.EPS / ALPHA_MAX
+EPS = np.float32(1e-6)
+ALPHA_MAX = np.float32(1e4)
+#: output rows per chunk of the full-resolution moments (stereo_unc.models.hybrid.ROW_CHUNK)
+ROW_CHUNK = 64
+
+
+def softplus(x: np.ndarray) -> np.ndarray:
+    """``F.softplus(x)`` (beta 1, threshold 20: ``x`` itself above 20), float32."""
+    with np.errstate(over="ignore"):
+        y = np.log1p(np.exp(x))
+    return np.where(x > np.float32(20.0), x, y)
+
+
+def log_softmax(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    """``F.log_softmax(x, axis)``: ``x - max - log(sum(exp(x - max)))``."""
+    z = x - x.max(axis, keepdims=True)
+    return z - np.log(np.exp(z).sum(axis, keepdims=True))
+
+
+@dataclass(frozen=True)
+class PixelMoments:
+    """stereo_unc.mogel.PixelMoments for one image: ``log_p``, ``aleatoric_k``, ``epistemic_k`` [K, ...];
+    ``aleatoric``, ``epistemic`` [...]."""
+
+    log_p: np.ndarray
+    aleatoric_k: np.ndarray
+    epistemic_k: np.ndarray
+    aleatoric: np.ndarray
+    epistemic: np.ndarray
+
+    @property
+    def p(self) -> np.ndarray:
+        return np.exp(self.log_p)
+
+    @property
+    def component(self) -> np.ndarray:
+        """``argmax_k p_k``, the FIRST of equal maxima (as ``log_p.max(1).indices``)."""
+        return self.log_p.argmax(0)
+
+
+def check_calibration(scale: float, power: float, tail: float = 1.0) -> None:
+    """stereo_unc.mogel._check_calibration, plus the tail factor (a positive finite number)."""
+    if not (scale > 0 and math.isfinite(scale)):
+        raise OptionError(f"calibration scale must be a positive finite number, got {scale}")
+    if not (math.isfinite(power) and power > -0.5):
+        raise OptionError(f"calibration power must be a finite number > -0.5, got {power}")
+    if not (tail > 0 and math.isfinite(tail)):
+        raise OptionError(f"calibration tail must be a positive finite number, got {tail}")
+
+
+def pixel_moments(mog: np.ndarray, k: int, scale: float = 1.0, alpha_min: float = 1.0, power: float = 0.0,
+                  tail: float = 1.0) -> PixelMoments:
+    """Per-pixel uncertainties of raw outputs ``mog`` [4K, ...] (stereo_unc.mogel.pixel_moments): ``p`` the
+    softmax of the logits, ``nu = softplus + EPS``, ``alpha = min(alpha_min + softplus + EPS, ALPHA_MAX)``, ``beta =
+    softplus + EPS``; calibration ``beta -> f beta`` with ``f = scale^2`` or, with ``power``, ``scale^2 V^(2 power)``
+    (V the pixel's total variance before it, stereo_unc.mogel.rescale); then the tail (module docstring).
+    ``aleatoric = sum_k p_k beta_k / (alpha_k - 1)``, ``epistemic = sum_k p_k beta_k / (nu_k (alpha_k - 1))``."""
+    if k < 1 or mog.shape[0] != 4 * k:
+        raise ValueError(f"pixel_moments: expected [4K = {4 * k}, ...] raw outputs, got {mog.shape}")
+    check_calibration(scale, power, tail)
+    logits, nu_raw, alpha_raw, beta_raw = mog[:k], mog[k : 2 * k], mog[2 * k : 3 * k], mog[3 * k :]
+    log_p = log_softmax(logits, 0)
+    p = np.exp(log_p)
+    nu = softplus(nu_raw) + EPS
+    alpha = np.minimum(np.float32(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
+    beta = softplus(beta_raw) + EPS
+    s2 = np.float32(scale * scale)
+    if scale != 1.0 and power == 0.0:
+        beta = beta * s2
+    ale_k = beta / (alpha - np.float32(1.0))
+    epi_k = ale_k / nu
+    ale, epi = (p * ale_k).sum(0), (p * epi_k).sum(0)
+    if power != 0.0:  # every variance is linear in beta: the per-pixel factor of rescale
+        f2 = np.power(ale + epi, np.float32(2.0 * power)) * s2
+        ale, epi = ale * f2, epi * f2
+        ale_k, epi_k = ale_k * f2, epi_k * f2
+    if tail != 1.0:  # alpha -> t alpha, beta -> t beta after the calibration
+        t = np.float32(tail)
+        beta_cal = ale_k * (alpha - np.float32(1.0))
+        ale_k = (t * beta_cal) / (t * alpha - np.float32(1.0))
+        epi_k = ale_k / nu
+        ale, epi = (p * ale_k).sum(0), (p * epi_k).sum(0)
+    return PixelMoments(log_p=log_p, aleatoric_k=ale_k, epistemic_k=epi_k, aleatoric=ale, epistemic=epi)
+
+
+def log_variance(mog: np.ndarray, k: int, alpha_min: float) -> np.ndarray:
+    """``log(aleatoric + epistemic + 1e-6)`` of raw outputs [4K, ...], uncalibrated
+    (stereo_unc.models.hybrid._log_variance), as ``log(sum_k p_k beta_k / (alpha_k - 1) (1 + 1 / nu_k) + 1e-6)``
+    (stereo_unc.mogel.total_variance: the same sum, to float rounding, with fewer full-size passes)."""
+    logits, nu_raw, alpha_raw, beta_raw = mog[:k], mog[k : 2 * k], mog[2 * k : 3 * k], mog[3 * k :]
+    e = np.exp(logits - logits.max(0, keepdims=True))
+    nu = softplus(nu_raw) + EPS
+    alpha = np.minimum(np.float32(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
+    beta = softplus(beta_raw) + EPS
+    beta /= alpha - np.float32(1.0)
+    beta *= np.float32(1.0) + np.float32(1.0) / nu
+    beta *= e
+    total = beta.sum(0) / e.sum(0)
+    return np.log(total + np.float32(1e-6))
+
+
+def branch_log_variance(half: np.ndarray, k: int, alpha_min: float, size: tuple[int, int],
+                        rows: Callable[[int, int], np.ndarray], chunk: int = ROW_CHUNK) -> np.ndarray:
+    """The log total variance [H,W] of a head's 1/2-resolution raw output ``half`` [4K,H/2,W/2] after its bilinear
+    upsampling to ``size`` (exactly twice the size), ``chunk`` output rows at a time; ``rows(r0, r1)`` gives those
+    rows of the upsampled map (stereo_unc.models.hybrid.branch_log_variance)."""
+    hh, ww = int(size[0]), int(size[1])
+    if (hh, ww) != (2 * half.shape[-2], 2 * half.shape[-1]):
+        raise ValueError(f"branch_log_variance: size {hh}x{ww} is not twice {half.shape[-2:]}")
+    out = np.empty((hh, ww), np.float32)
+
+    def one(r0: int) -> None:
+        r1 = min(hh, r0 + chunk)
+        out[r0:r1] = log_variance(rows(r0, r1), k, alpha_min)
+
+    map_chunks(one, range(0, hh, chunk))
+    return out
+
+
+def moment_maps(rows: Callable[[int, int], np.ndarray], h: int, w: int, k: int, core: tuple[int, int] | None,
+                sums: dict[str, np.ndarray], scale: float, power: float, alpha_min: float,
+                tail: float = 1.0) -> dict[str, np.ndarray]:
+    """Aleatoric, epistemic and component maps of one image [H,W], :data:`ROW_CHUNK` rows at a time from
+    ``rows(r0, r1)`` (the raw parameters of those rows, [4K, r1 - r0, W]), and into ``sums`` the float64 sums over
+    the ``core`` rows that the image-level summary needs (``n``, ``p``, ``epi_k``, ``ale_k``, ``ent``)
+    (stereo_unc.inference.predictor.Predictor._moment_maps)."""
+    ale = np.empty((h, w), np.float32)
+    epi = np.empty((h, w), np.float32)
+    comp = np.empty((h, w), np.int16)
+    c0, c1 = core if core is not None else (0, h)
+
+    def one(r0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+        r1 = min(h, r0 + ROW_CHUNK)
+        m = pixel_moments(rows(r0, r1), k, scale, alpha_min=alpha_min, power=power, tail=tail)
+        ale[r0:r1] = m.aleatoric
+        epi[r0:r1] = m.epistemic
+        comp[r0:r1] = m.component
+        a, b = max(r0, c0) - r0, min(r1, c1) - r0  # the core rows inside this chunk
+        if b <= a:
+            return None
+        p = m.p[:, a:b]
+        return (p.sum((1, 2), dtype=np.float64), m.epistemic_k[:, a:b].sum((1, 2), dtype=np.float64),
+                m.aleatoric_k[:, a:b].sum((1, 2), dtype=np.float64),
+                -float((p * m.log_p[:, a:b]).sum(dtype=np.float64)))
+
+    acc = {key: np.zeros(k, np.float64) for key in ("p", "epi_k", "ale_k")}
+    ent = 0.0
+    for part in map_chunks(one, range(0, h, ROW_CHUNK)):  # summed in chunk order, whatever the threads
+        if part is not None:
+            acc["p"] += part[0]
+            acc["epi_k"] += part[1]
+            acc["ale_k"] += part[2]
+            ent += part[3]
+    sums["n"] = np.array([(c1 - c0) * w], dtype=np.float64)
+    sums.update(acc)
+    sums["ent"] = np.array([ent])
+    return {"aleatoric": ale, "epistemic": epi, "components": comp}

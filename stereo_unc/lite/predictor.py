@@ -1,0 +1,180 @@
+"""``LitePredictor``: the torch-free twin of stereo_unc.inference.predictor.Predictor for weights with lite graphs.
+
+``LitePredictor(weights).predict(left, right)`` returns the same :class:`~stereo_unc.inference.prediction.Prediction`
+(disparity, aleatoric / epistemic variances, components; the same ``meta`` keys, with ``meta["predictor"]["runtime"]
+= "lite"``) as ``Predictor.predict`` does for the same weights, to float rounding: the same range pass, exposure gain,
+SGBM prior (stereo_unc.inference.*, taking results the early thread computed ahead), the forward of
+stereo_unc.lite.model, the row-chunked moments of stereo_unc.lite.moments, the range guard, the summary and, with
+``tile_rows``, the same row bands (stereo_unc.inference.tiling).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from stereo_unc.errors import OptionError, WeightsError
+from stereo_unc.inference.prediction import Prediction, _keep_in_range, _summary, _upscale, check_pair
+from stereo_unc.inference.range import search_range, working_pair
+from stereo_unc.inference.sgbm import model_prior, right_disparity
+from stereo_unc.lite.census import to_float
+from stereo_unc.lite.graphs import lite_spec, verify_graphs
+from stereo_unc.lite.model import LiteHybrid
+from stereo_unc.lite.moments import check_calibration, moment_maps
+from stereo_unc.lite.resample import bilinear_rows
+
+
+class LitePredictor:
+    """Loads a record's lite graphs once (sha256-checked); ``predict`` runs a pair (see the module docstring)."""
+
+    family = "hybrid"
+    #: which predictor this is (stereo_unc.inference.run.estimate_memory sizes the lite runtime's bands by it)
+    runtime = "lite"
+
+    def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
+                 downsample: int | None = None, amp: bool = False, exposure: bool = True) -> None:
+        import cv2
+
+        from stereo_unc.weights import get_record
+
+        if device != "cpu":
+            raise OptionError(f"the lite runtime runs on the CPU only, got --device {device} (use --runtime torch)")
+        if amp:
+            raise OptionError("--amp works on CUDA only")
+        if threads is not None:
+            if threads < 1:
+                raise OptionError(f"--threads must be >= 1, got {threads}")
+            if cv2.getNumThreads() != threads:  # not while inference.early's SGBM may run with the same count
+                cv2.setNumThreads(threads)
+        t0 = time.perf_counter()
+        self.record = get_record(weights)
+        spec = lite_spec(self.record) if self.record.kind == "network" else None
+        if spec is None:
+            raise WeightsError(f"weights {self.record.name!r} have no lite graphs (use --runtime torch)")
+        self.model = LiteHybrid(spec.config, verify_graphs(self.record, spec))
+        self.load_seconds = time.perf_counter() - t0
+        self.device = "cpu"
+        self.downsample = downsample
+        cfg = self.model.cfg
+        self.K = int(cfg.K)
+        #: the calibration of stereo_unc.mogel.rescale (and the tail factor, see stereo_unc.lite.moments)
+        self.calibration_scale = float(getattr(cfg, "calibration_scale", 1.0))
+        self.calibration_power = float(getattr(cfg, "calibration_power", 0.0))
+        self.calibration_tail = float(getattr(cfg, "calibration_tail", 1.0))
+        check_calibration(self.calibration_scale, self.calibration_power, self.calibration_tail)
+        self.exposure = exposure
+
+    @property
+    def name(self) -> str:
+        return self.record.name
+
+    @property
+    def tile_overlap(self) -> int:
+        """Rows of context per band side when tiling (Predictor.tile_overlap)."""
+        return 192 if getattr(self.model.cfg, "unc_branch", False) else 144
+
+    has_sgbm_prior = True
+    has_uncertainty = True
+
+    def describe(self) -> dict[str, Any]:
+        """The sidecar's ``weights`` record: Predictor.describe's keys, ``runtime`` "lite"."""
+        return {"weights": self.record.name, "name": self.record.name, "sha256": self.record.sha256,
+                "family": self.family, "K": self.K, "device": self.device,
+                "calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power,
+                "format": "record", "runtime": "lite"}
+
+    def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
+                keep_params: bool = False, tile_rows: int | None = None,
+                tile_overlap: int | None = None) -> Prediction:
+        """Disparity and uncertainty for one uint8 RGB pair (Predictor.predict; ``keep_params`` is torch-only)."""
+        check_pair(left, right)
+        if keep_params:
+            raise OptionError("keep_params (the MoG-EL parameters as torch tensors) needs the torch runtime")
+        if not (0.05 <= scale <= 1.0):
+            raise OptionError(f"--scale must be in [0.05, 1], got {scale}")
+        timings: dict[str, float] = {}
+        t_all = time.perf_counter()
+        H, W = left.shape[:2]  # noqa: N806
+        meta: dict[str, Any] = {"input_size": [W, H], "scale": scale}
+        left, right = working_pair(left, right, scale)
+        sx = W / left.shape[1]
+        t = time.perf_counter()
+        if self.exposure:
+            from stereo_unc.inference.exposure import normalise_exposure
+
+            left, right, g = normalise_exposure(left, right)
+            meta["exposure"] = g.record()
+        md = search_range(left, right, max_disp, sx, meta)
+        timings["range"] = time.perf_counter() - t
+        pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
+        _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
+        if scale != 1.0:
+            pred = _upscale(pred, W, H, sx)
+        timings["total"] = time.perf_counter() - t_all
+        pred.meta.update(meta)
+        pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+        pred.meta["predictor"] = self.describe()
+        return pred
+
+    def predict_many(self, lefts: list[np.ndarray], rights: list[np.ndarray],
+                     max_disp: int | None = None) -> list[Prediction]:
+        """One pair at a time (the lite runtime has no batched pass; each result equals a batched one)."""
+        for left, right in zip(lefts, rights, strict=True):
+            check_pair(left, right)
+        return [self.predict(a, b, max_disp=max_disp) for a, b in zip(lefts, rights, strict=True)]
+
+    def _run(self, left: np.ndarray, right: np.ndarray, md: int, timings: dict[str, float],
+             tile_rows: int | None, tile_overlap: int | None) -> Prediction:
+        """Prior, forward and moments (whole image or row bands); Predictor._run + _finish."""
+        cfg = self.model.cfg
+        t = time.perf_counter()
+        res = model_prior(left, right, md, sgbm_pad=bool(cfg.sgbm_pad), pad_untrusted=bool(cfg.pad_untrusted))
+        d_right = right_disparity(left, right, md)
+        timings["sgbm"] = time.perf_counter() - t
+        t = time.perf_counter()
+        lf, rf = to_float(left), to_float(right)
+        d0, valid = res.disparity, res.valid.astype(np.float32)
+        h = left.shape[0]
+        meta: dict[str, Any] = {}
+        band_sums: list[dict[str, np.ndarray]] = []
+        if tile_rows and tile_rows < h:
+            from stereo_unc.inference.tiling import Band, run_bands
+
+            ov = self.tile_overlap if tile_overlap is None else tile_overlap
+
+            def band(b: Band) -> dict[str, np.ndarray]:
+                y0, y1 = b.y0, b.y1
+                band_sums.append({})
+                return self._band_maps(lf[:, y0:y1], rf[:, y0:y1], d0[y0:y1], valid[y0:y1], d_right[y0:y1],
+                                       (b.c0 - y0, b.c1 - y0), band_sums[-1])
+
+            maps = run_bands(band, h, tile_rows, overlap=ov, discrete=("components",))
+            meta["tiling"] = {"bands": len(band_sums), "core_rows": tile_rows, "overlap": ov,
+                              "method": "full-width horizontal bands, linear blend over the overlap"}
+        else:
+            band_sums.append({})
+            maps = self._band_maps(lf, rf, d0, valid, d_right, None, band_sums[-1])
+        timings["network"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pred = Prediction(disparity=maps["disparity"], aleatoric=maps["aleatoric"], epistemic=maps["epistemic"],
+                          components=maps["components"], meta=meta)
+        pred.meta["summary"] = _summary(band_sums)
+        timings["moments"] = time.perf_counter() - t
+        pred.meta["outputs"] = ["disparity", "aleatoric", "epistemic", "components"]
+        pred.meta["notes"] = ["this model predicts no occlusion"]
+        return pred
+
+    def _band_maps(self, lf: np.ndarray, rf: np.ndarray, d0: np.ndarray, valid: np.ndarray, d_right: np.ndarray,
+                   core: tuple[int, int] | None, sums: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Forward + moments of one band (or the whole image); Predictor._band_maps for a cue-head hybrid."""
+        out = self.model.forward(np.ascontiguousarray(lf), np.ascontiguousarray(rf), np.ascontiguousarray(d0),
+                                 np.ascontiguousarray(valid), np.ascontiguousarray(d_right))
+        half = out["mog_half"]
+        h, w = out["disp"].shape
+        maps: dict[str, np.ndarray] = {"disparity": out["disp"]}
+        maps.update(moment_maps(lambda r0, r1: bilinear_rows(half, (h, w), r0, r1), h, w, self.K, core, sums,
+                                self.calibration_scale, self.calibration_power, float(self.model.cfg.alpha_min),
+                                self.calibration_tail))
+        return maps

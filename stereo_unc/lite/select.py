@@ -1,0 +1,60 @@
+"""Which runtime ``stereo-unc predict --runtime auto|torch|lite`` uses (no torch imported here).
+
+``auto`` takes the lite runtime (stereo_unc.lite) when the weights name a record with a ``[lite]`` table whose model
+it implements and whose graph files are installed, on ``--device cpu``, without ``--amp`` and without ``--batch`` > 1
+(the lite runtime runs pairs one at a time); else the torch predictor. ``lite`` refuses with one line where auto
+would not take it.
+"""
+
+from __future__ import annotations
+
+from stereo_unc.errors import OptionError, WeightsError
+
+RUNTIMES = ("auto", "torch", "lite")
+
+
+def lite_obstacle(weights: str, device: str = "cpu", amp: bool = False, batch: int = 1) -> str | None:
+    """Why the lite runtime cannot run these options (one phrase), or None when it can. Reads the weights records
+    and checks the graph files exist (their sha256 is checked when they are loaded)."""
+    from stereo_unc.lite.graphs import graph_path, lite_spec
+    from stereo_unc.lite.model import LiteUnsupportedError, check_supported
+    from stereo_unc.weights import get_record
+
+    if device != "cpu":
+        return f"it runs on the CPU only (--device {device})"
+    if amp:
+        return "it has no mixed precision (--amp)"
+    if batch > 1:
+        return "it runs pairs one at a time (--batch > 1)"
+    try:
+        rec = get_record(weights)
+    except WeightsError:
+        return f"--weights {weights!r} is not a weights record with lite graphs (a checkpoint file or unknown name)"
+    try:
+        spec = lite_spec(rec) if rec.kind == "network" else None
+    except WeightsError as e:
+        return str(e)
+    if spec is None:
+        return f"weights {rec.name!r} have no lite graphs (no [lite] table in their record)"
+    try:
+        check_supported(spec.config)
+    except LiteUnsupportedError as e:
+        return str(e)
+    missing = [g.file for g in spec.graphs.values() if graph_path(g) is None]
+    if missing:
+        return f"the lite graph {missing[0]} of {rec.name!r} is not installed"
+    return None
+
+
+def choose_runtime(runtime: str, weights: str, device: str = "cpu", amp: bool = False, batch: int = 1) -> str:
+    """``"lite"`` or ``"torch"`` for ``--runtime`` and the other options (see the module docstring)."""
+    if runtime not in RUNTIMES:
+        raise OptionError(f"--runtime must be one of {', '.join(RUNTIMES)}, got {runtime!r}")
+    if runtime == "torch":
+        return "torch"
+    why = lite_obstacle(weights, device, amp, batch if runtime == "auto" else 1)
+    if why is None:
+        return "lite"
+    if runtime == "lite":
+        raise OptionError(f"--runtime lite: {why} (use --runtime torch or auto)")
+    return "torch"
