@@ -43,9 +43,10 @@ class Calibration:
 
 class _PIT:
     """F_s(y) for many s without recomputing the standardised residuals (float64 numpy). ``power``: residuals
-    also divided by ``V^power`` (V the total variance, stereo_unc.mogel.rescale's per-target factor)."""
+    also divided by ``V^power`` (V the total variance, stereo_unc.mogel.rescale's per-target factor); ``tail``:
+    degrees of freedom times ``tail`` (rescale's ``alpha -> t alpha, beta -> t beta`` keeps the scale)."""
 
-    def __init__(self, params: mogel.MoGParams, y: torch.Tensor, power: float = 0.0) -> None:
+    def __init__(self, params: mogel.MoGParams, y: torch.Tensor, power: float = 0.0, tail: float = 1.0) -> None:
         with torch.no_grad():
             k = params.K
             g = params.gamma.reshape(-1).double()
@@ -54,7 +55,7 @@ class _PIT:
                 v = mogel.total_variance(params).reshape(-1, 1).double()
                 scale = scale * v.pow(power)
             self.z = ((y.reshape(-1).double() - g)[:, None] / scale).numpy()
-            self.df = params.df().reshape(-1, k).double().numpy()
+            self.df = params.df().reshape(-1, k).double().numpy() * tail
             self.p = params.p.reshape(-1, k).double().numpy()
 
     def __call__(self, s: float) -> np.ndarray:
@@ -115,25 +116,33 @@ class GroupCalibration:
     after: dict[str, dict[float, float]]
     n: dict[str, int]
     search: dict[float, float]
+    tail: float = 1.0
+    #: the best worst-case error for each (tail, power) tried
+    search_tail: dict[tuple[float, float], float] | None = None
 
     def to_dict(self) -> dict[str, object]:
         def fmt(c: dict[str, dict[float, float]]) -> dict[str, dict[str, float]]:
             return {g: {f"{q:g}": round(v, 4) for q, v in cq.items()} for g, cq in c.items()}
 
-        return {"scale": self.scale, "power": self.power, "n": self.n, "coverage_before": fmt(self.before),
-                "coverage_after": fmt(self.after), "worst_error_by_power": {f"{p:g}": round(e, 4)
-                                                                          for p, e in self.search.items()}}
+        out: dict[str, object] = {"scale": self.scale, "power": self.power, "tail": self.tail, "n": self.n,
+                                  "coverage_before": fmt(self.before), "coverage_after": fmt(self.after),
+                                  "worst_error_by_power": {f"{p:g}": round(e, 4) for p, e in self.search.items()}}
+        if self.search_tail:
+            out["worst_error_by_tail_power"] = {f"{t:g}/{p:g}": round(e, 4) for (t, p), e in self.search_tail.items()}
+        return out
 
 
 def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray,
                     powers: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5),
                     levels: tuple[float, ...] = LEVELS, lo: float = 0.25, hi: float = 4.0,
-                    steps: int = 57) -> GroupCalibration:
+                    steps: int = 57, tails: tuple[float, ...] = (1.0,)) -> GroupCalibration:
     """Fit ``(scale, power)`` so that every group's coverage at every level is as close to nominal as possible:
     the smallest worst case ``max_{group, q} |cov(q) - q|`` over a log grid of ``steps`` scales in ``[lo, hi]``
     for each power in ``powers`` (ties: the smallest summed error), the best scale refined once on a grid 8x
     finer. ``params`` and ``y`` are flat ([n, K] and [n], finite targets); ``groups`` [n] labels the targets
-    (e.g. "kitti", "middlebury"), so that one kind of scene cannot buy its calibration with another's."""
+    (e.g. "kitti", "middlebury"), so that one kind of scene cannot buy its calibration with another's.
+    ``tails``: also search the tail factor of stereo_unc.mogel.rescale over these values (each ``t`` must keep
+    ``t alpha > 1`` for every target); ``search`` then holds each power's best over the tails."""
     if not levels or any(not (0.0 < q < 1.0) for q in levels):
         raise OptionError(f"calibration levels must lie strictly between 0 and 1, got {levels}")
     groups = np.asarray(groups)
@@ -153,19 +162,26 @@ def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray
 
     grid = np.geomspace(lo, hi, steps)
     ratio = float(grid[1] / grid[0])
-    best: tuple[tuple[float, float], float, float] | None = None
+    a_min = float(params.alpha.min())
+    if any(not (t > 0 and t * a_min > 1.0) for t in tails):
+        raise OptionError(f"calibration tails must keep t * alpha > 1 (smallest alpha {a_min:.4g}), got {tails}")
+    best: tuple[tuple[float, float], float, float, float] | None = None
     search: dict[float, float] = {}
-    for power in powers:
-        pit = _PIT(params, y, power)
-        s0 = float(min(grid, key=lambda s: err(cov(pit, float(s)))))
-        fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
-        s1 = float(min(fine, key=lambda s: err(cov(pit, float(s)))))
-        e = err(cov(pit, s1))
-        search[float(power)] = e[0]
-        if best is None or e < best[0]:
-            best = (e, s1, float(power))
+    search_tail: dict[tuple[float, float], float] = {}
+    for tail in tails:
+        for power in powers:
+            pit = _PIT(params, y, power, tail)
+            s0 = float(min(grid, key=lambda s: err(cov(pit, float(s)))))
+            fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
+            s1 = float(min(fine, key=lambda s: err(cov(pit, float(s)))))
+            e = err(cov(pit, s1))
+            search[float(power)] = min(e[0], search.get(float(power), np.inf))
+            search_tail[(float(tail), float(power))] = e[0]
+            if best is None or e < best[0]:
+                best = (e, s1, float(power), float(tail))
     assert best is not None
-    _, s_best, p_best = best
+    _, s_best, p_best, t_best = best
     return GroupCalibration(scale=s_best, power=p_best, before=cov(_PIT(params, y), 1.0),
-                            after=cov(_PIT(params, y, p_best), s_best),
-                            n={g: int(m.sum()) for g, m in masks.items()}, search=search)
+                            after=cov(_PIT(params, y, p_best, t_best), s_best),
+                            n={g: int(m.sum()) for g, m in masks.items()}, search=search, tail=t_best,
+                            search_tail=search_tail if len(tails) > 1 else None)

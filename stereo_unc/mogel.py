@@ -184,14 +184,25 @@ def total_variance(params: MoGParams) -> Tensor:
     return (params.p * params.beta / (params.alpha - 1.0) * (1.0 + 1.0 / params.nu)).sum(-1)
 
 
-def _check_calibration(s: float, power: float) -> None:
+def _check_calibration(s: float, power: float, tail: float = 1.0) -> None:
     if not (s > 0 and math.isfinite(s)):
         raise OptionError(f"calibration scale must be a positive finite number, got {s}")
     if not (math.isfinite(power) and power > -0.5):
         raise OptionError(f"calibration power must be a finite number > -0.5, got {power}")
+    if not (tail > 0 and math.isfinite(tail)):
+        raise OptionError(f"calibration tail must be a positive finite number, got {tail}")
 
 
-def rescale(params: MoGParams, s: float, power: float = 0.0) -> MoGParams:
+def _tail_factor(alpha: Tensor, tail: float) -> Tensor:
+    """``t (alpha - 1) / (t alpha - 1)``: how the tail calibration (``alpha -> t alpha``, ``beta -> t beta``)
+    changes each component's variances ``beta / (alpha - 1)``; refuses a ``t`` that leaves some ``t alpha <= 1``
+    (an infinite variance)."""
+    if float(alpha.min()) * tail <= 1.0:
+        raise OptionError(f"calibration tail {tail} leaves a component with t * alpha <= 1 (infinite variance)")
+    return tail * (alpha - 1.0) / (tail * alpha - 1.0)
+
+
+def rescale(params: MoGParams, s: float, power: float = 0.0, tail: float = 1.0) -> MoGParams:
     """The predictive distribution scaled about ``gamma`` by ``s`` (post-hoc calibration).
 
     Every component's Student-t scale ``sqrt(beta (1 + nu) / (nu alpha))`` is proportional to ``sqrt(beta)``,
@@ -204,15 +215,25 @@ def rescale(params: MoGParams, s: float, power: float = 0.0) -> MoGParams:
     still increasing in ``V`` for ``power > -1/2``, so the ranking of uncertainties (Spearman, AUSE) is
     unchanged, while large and small variances are widened by different amounts (a scale fitted on one kind of
     scene can over-cover where variances are large and under-cover where they are small).
+
+    ``tail`` (``t``): then every component's ``alpha -> t alpha`` and ``beta -> t beta``. The Student-t scale
+    ``sqrt(beta (1 + nu) / (nu alpha))`` is unchanged and its degrees of freedom ``2 alpha`` are multiplied by
+    ``t``: ``t < 1`` gives heavier tails (central intervals narrower at 68 % relative to 95 %), which one scale
+    cannot do. Variances become ``t beta / (t alpha - 1)``; every pixel's grow by nearly the same factor when
+    alpha sits at its floor (the shipped default: 99.9 % of responsibility within 0.05 of alpha_min = 2), so the
+    ranking is unchanged there. ``t alpha`` must stay above 1.
     """
-    _check_calibration(s, power)
-    if s == 1.0 and power == 0.0:
+    _check_calibration(s, power, tail)
+    if s == 1.0 and power == 0.0 and tail == 1.0:
         return params
     f2 = s * s
     if power != 0.0:
         f2 = f2 * total_variance(params).unsqueeze(-1).pow(2.0 * power)
-    return MoGParams(logits=params.logits, p=params.p, gamma=params.gamma, nu=params.nu, alpha=params.alpha,
-                     beta=params.beta * f2)
+    alpha, beta = params.alpha, params.beta * f2
+    if tail != 1.0:
+        _tail_factor(alpha, tail)  # refuses t alpha <= 1
+        alpha, beta = alpha * tail, beta * tail
+    return MoGParams(logits=params.logits, p=params.p, gamma=params.gamma, nu=params.nu, alpha=alpha, beta=beta)
 
 
 def _lgamma_ratio(alpha: Tensor) -> Tensor:
@@ -437,14 +458,15 @@ class PixelMoments:
 
 
 def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.0,  # noqa: N803
-                  power: float = 0.0) -> PixelMoments:
+                  power: float = 0.0, tail: float = 1.0) -> PixelMoments:
     """The per-pixel uncertainties of :func:`moments` straight from a network's channel-first head output.
 
     ``mog`` is ``[N, 4K, ...]`` laid out as ``[logits_1..K, nu_raw_1..K, alpha_raw_1..K, beta_raw_1..K]`` on
     axis 1 (the raw layout of :func:`activate` without ``gamma``, channels first, as convolutions produce it).
     The activations are those of :func:`from_parts` (with the floor of :func:`alpha_floor_raw`: ``alpha =
     alpha_min + softplus(alpha_raw) + EPS``), the calibration of :func:`rescale` (``beta -> scale^2 beta``;
-    with ``power``, its per-target factor) and the variances those of :class:`Moments`: ``aleatoric = sum_k
+    with ``power``, its per-target factor; with ``tail``, its ``alpha -> t alpha``, ``beta -> t beta``) and the
+    variances those of :class:`Moments`: ``aleatoric = sum_k
     p_ik beta_ik / (alpha_ik - 1)`` (paper Eq. ``aleatoric_component`` weighted by the pixel's ``p_ik``) and
     ``epistemic = sum_k p_ik beta_ik / (nu_ik (alpha_ik - 1))`` (Eq. ``epistemic`` with the pixel's ``p_ik``).
     Equal to ``moments(rescale(activate(...)))`` up to float rounding, without moving the component axis last:
@@ -453,7 +475,7 @@ def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.
     """
     if K < 1 or mog.dim() < 2 or mog.shape[1] != 4 * K:
         raise InvalidInputError(f"pixel_moments: expected [N, 4K = {4 * K}, ...] raw outputs, got {tuple(mog.shape)}")
-    _check_calibration(scale, power)
+    _check_calibration(scale, power, tail)
     if not (alpha_min >= 1.0 and math.isfinite(alpha_min)):
         raise OptionError(f"alpha_min must be a finite number >= 1, got {alpha_min}")
     logits, nu_raw, alpha_raw, beta_raw = mog.split(K, 1)
@@ -471,6 +493,10 @@ def pixel_moments(mog: Tensor, K: int, scale: float = 1.0, alpha_min: float = 1.
         f2 = (aleatoric + epistemic).pow(2.0 * power) * (scale * scale)
         aleatoric, epistemic = aleatoric * f2, epistemic * f2
         aleatoric_k, epistemic_k = aleatoric_k * f2.unsqueeze(1), epistemic_k * f2.unsqueeze(1)
+    if tail != 1.0:  # rescale's alpha -> t alpha, beta -> t beta, after the scale
+        r = _tail_factor(alpha, tail)
+        aleatoric_k, epistemic_k = aleatoric_k * r, epistemic_k * r
+        aleatoric, epistemic = (p * aleatoric_k).sum(1), (p * epistemic_k).sum(1)
     return PixelMoments(log_p=log_p, aleatoric_k=aleatoric_k, epistemic_k=epistemic_k,
                         aleatoric=aleatoric, epistemic=epistemic)
 

@@ -115,3 +115,27 @@ def test_fit_scale_power_brings_two_kinds_of_scene_to_nominal() -> None:
     assert cal.power == pytest.approx(0.2)
     assert all(abs(c - q) < 0.03 for g in ("a", "b") for q, c in cal.after[g].items())
     assert cal.search[0.0] > 0.1 > cal.search[0.2]
+
+
+def test_fit_scale_power_finds_heavier_tails() -> None:
+    """Targets drawn from a Student-t with 3 degrees of freedom while the model says 6 (alpha = 3): no scale
+    brings both 68 % and 95 % to nominal, the tail factor 0.5 does; a tail that leaves t alpha <= 1 is refused."""
+    from stereo_unc.calibration import fit_scale_power
+
+    rng = np.random.default_rng(1)
+    n, K = 20000, 1  # noqa: N806
+    f64 = torch.float64
+    params = mogel.MoGParams(logits=torch.zeros(n, K, dtype=f64), p=torch.ones(n, K, dtype=f64),
+                             gamma=torch.zeros(n, 1, dtype=f64), nu=torch.full((n, K), 1.0, dtype=f64),
+                             alpha=torch.full((n, K), 3.0, dtype=f64),
+                             beta=torch.full((n, K), 1.5, dtype=f64))  # Student-t scale 1
+    y = torch.from_numpy(rng.standard_t(3.0, n))
+    groups = np.array(["a"] * n)
+    one = fit_scale_power(params, y, groups, powers=(0.0,))
+    cal = fit_scale_power(params, y, groups, powers=(0.0,), tails=(0.5, 0.75, 1.0))
+    assert cal.tail == pytest.approx(0.5) and cal.scale == pytest.approx(1.0, rel=0.05)
+    assert max(abs(c - q) for q, c in cal.after["a"].items()) < 0.01
+    assert max(abs(c - q) for q, c in one.after["a"].items()) > 0.01
+    assert cal.to_dict()["worst_error_by_tail_power"]["0.5/0"] < cal.to_dict()["worst_error_by_tail_power"]["1/0"]
+    with pytest.raises(OptionError):
+        fit_scale_power(params, y, groups, powers=(0.0,), tails=(0.3,))

@@ -412,3 +412,27 @@ def test_rescale_power_keeps_the_ranking_and_matches_pixel_moments() -> None:
     torch.testing.assert_close(got.aleatoric + got.epistemic, cal, rtol=1e-9, atol=0)
     with pytest.raises(OptionError):
         M.rescale(params, 1.0, power=-0.5)
+
+
+def test_rescale_tail_keeps_the_scale_multiplies_the_df_and_matches_pixel_moments() -> None:
+    """tail t: alpha -> t alpha, beta -> t beta (Student-t scale unchanged, df times t); pixel_moments gives the
+    moments of that rescaled distribution, and a t that leaves t alpha <= 1 is refused."""
+    g = torch.Generator().manual_seed(7)
+    K = 3  # noqa: N806
+    mog = torch.randn(1, 4 * K, 5, 6, generator=g, dtype=torch.float64)
+    gamma = torch.rand(1, 1, 5, 6, generator=g, dtype=torch.float64) * 30.0
+    floored = torch.cat([mog[:, : 2 * K], M.alpha_floor_raw(mog[:, 2 * K : 3 * K], 2.0), mog[:, 3 * K :]], 1)
+    params = M.activate(torch.cat([gamma, floored], 1).permute(0, 2, 3, 1), K)
+    cal = M.rescale(params, 1.4, power=0.3, tail=0.6)
+    base = M.rescale(params, 1.4, power=0.3)
+    torch.testing.assert_close(cal.df(), 0.6 * base.df())
+    torch.testing.assert_close(cal.scale(), base.scale())
+    got = M.pixel_moments(mog, K, scale=1.4, alpha_min=2.0, power=0.3, tail=0.6)
+    want = M.moments(cal)
+    torch.testing.assert_close(got.aleatoric, want.aleatoric, rtol=1e-9, atol=0)
+    torch.testing.assert_close(got.epistemic, want.epistemic, rtol=1e-9, atol=0)
+    assert M.rescale(params, 1.0, tail=1.0) is params
+    with pytest.raises(OptionError):
+        M.rescale(params, 1.0, tail=0.4)  # 0.4 * alpha <= 1 where alpha sits at its floor of 2
+    with pytest.raises(OptionError):
+        M.pixel_moments(mog, K, alpha_min=2.0, tail=0.0)

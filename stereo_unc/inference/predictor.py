@@ -91,6 +91,8 @@ class Predictor:
         self.calibration_scale = float(getattr(getattr(self.model, "cfg", None), "calibration_scale", 1.0))
         #: with it, the per-pixel factor calibration_scale * V^calibration_power (mogel.rescale)
         self.calibration_power = float(getattr(getattr(self.model, "cfg", None), "calibration_power", 0.0))
+        #: then alpha -> t alpha, beta -> t beta (heavier tails for t < 1; mogel.rescale)
+        self.calibration_tail = float(getattr(getattr(self.model, "cfg", None), "calibration_tail", 1.0))
         self.exposure = exposure and self.model is not None
 
     @property
@@ -155,8 +157,9 @@ class Predictor:
     def describe(self) -> dict[str, Any]:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
                 "family": self.family, "K": self.K, "device": str(self.device),
-                **({"calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power}
-                   if self.K else {}), **self.loaded.info, "runtime": "torch"}
+                **({"calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power,
+                    "calibration_tail": self.calibration_tail} if self.K else {}), **self.loaded.info,
+                "runtime": "torch"}
 
     @staticmethod
     def _check(left: np.ndarray, right: np.ndarray) -> None:
@@ -346,7 +349,7 @@ class Predictor:
         for r0 in range(0, h, ROW_CHUNK):
             r1 = min(h, r0 + ROW_CHUNK)
             m = mogel.pixel_moments(rows(r0, r1), self.K, self.calibration_scale, alpha_min=alpha_min,
-                                    power=self.calibration_power)
+                                    power=self.calibration_power, tail=self.calibration_tail)
             ale[r0:r1] = m.aleatoric[0].cpu().numpy()
             epi[r0:r1] = m.epistemic[0].cpu().numpy()
             comp[r0:r1] = m.component[0].cpu().numpy()
@@ -380,27 +383,17 @@ class Predictor:
             prior = self.prior_for(left, right, md, given)
             timings["sgbm"] = time.perf_counter() - t
             t = time.perf_counter()
-        h = left.shape[0]
-        meta: dict[str, Any] = {}
+        from stereo_unc.inference.tiling import maps_maybe_banded
+
         band_sums: list[dict[str, np.ndarray]] = []
-        if tile_rows and tile_rows < h:
-            from stereo_unc.inference.tiling import Band, run_bands
 
-            ov = self.tile_overlap if tile_overlap is None else tile_overlap
-
-            def band(b: Band) -> dict[str, np.ndarray]:
-                y0, y1 = b.y0, b.y1
-                pr = None if prior is None else tuple(p[..., y0:y1, :] for p in prior)
-                band_sums.append({})
-                return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr,
-                                       (b.c0 - y0, b.c1 - y0), keep_params, band_sums[-1])
-
-            maps = run_bands(band, h, tile_rows, overlap=ov, discrete=("components", "_raw"))
-            meta["tiling"] = {"bands": len(band_sums), "core_rows": tile_rows, "overlap": ov,
-                              "method": "full-width horizontal bands, linear blend over the overlap"}
-        else:
+        def rows(y0: int, y1: int, core: tuple[int, int] | None) -> dict[str, np.ndarray]:
+            pr = None if prior is None else tuple(p[..., y0:y1, :] for p in prior)
             band_sums.append({})
-            maps = self._band_maps(lt, rt, md, prior, None, keep_params, band_sums[-1])
+            return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr, core, keep_params, band_sums[-1])
+
+        ov = self.tile_overlap if tile_overlap is None else tile_overlap
+        maps, meta, _ = maps_maybe_banded(rows, left.shape[0], tile_rows, ov, discrete=("components", "_raw"))
         timings["network"] = time.perf_counter() - t
         return self._finish(maps, band_sums, meta, keep_params, timings, time.perf_counter())
 
@@ -433,7 +426,7 @@ class Predictor:
             if keep_params and maps.get("_raw") is not None:
                 pred.params = mogel.rescale(
                     mogel.activate(torch.from_numpy(np.ascontiguousarray(maps["_raw"])).float(), self.K),
-                    self.calibration_scale, self.calibration_power)
+                    self.calibration_scale, self.calibration_power, self.calibration_tail)
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t

@@ -86,6 +86,29 @@ def run_bands(fn: Callable[[Band], dict[str, np.ndarray]], height: int, rows: in
     return out
 
 
+def maps_maybe_banded(fn: Callable[[int, int, tuple[int, int] | None], dict[str, np.ndarray]], height: int,
+                      rows: int | None, overlap: int, discrete: tuple[str, ...] = ("components",)
+                      ) -> tuple[dict[str, np.ndarray], dict[str, object], int]:
+    """A predictor's maps of a whole image, or of full-width bands of ``rows`` rows when ``rows`` is below
+    ``height`` (:func:`run_bands`). ``fn(y0, y1, core)`` computes rows ``y0:y1``; ``core`` is the band's own rows
+    relative to ``y0`` (None for the whole image). Returns the maps, the ``tiling`` meta (empty when not banded)
+    and the number of calls."""
+    calls = 0
+
+    def one(y0: int, y1: int, core: tuple[int, int] | None) -> dict[str, np.ndarray]:
+        nonlocal calls
+        calls += 1
+        return fn(y0, y1, core)
+
+    if not rows or rows >= height:
+        return one(0, height, None), {}, calls
+    maps = run_bands(lambda b: one(b.y0, b.y1, (b.c0 - b.y0, b.c1 - b.y0)), height, rows, overlap=overlap,
+                     discrete=discrete)
+    meta = {"tiling": {"bands": calls, "core_rows": rows, "overlap": overlap,
+                       "method": "full-width horizontal bands, linear blend over the overlap"}}
+    return maps, meta, calls
+
+
 def _blend(maps: dict[str, np.ndarray], b: Band, height: int, overlap: int, discrete: tuple[str, ...],
            acc: dict[str, np.ndarray], wsum: np.ndarray, best_w: np.ndarray) -> None:
     """Add one band's maps into the accumulators (weighted sums; discrete maps: the heavier band's value)."""

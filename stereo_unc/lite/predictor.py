@@ -19,6 +19,7 @@ from stereo_unc.errors import OptionError, WeightsError
 from stereo_unc.inference.prediction import Prediction, _keep_in_range, _summary, _upscale, check_pair
 from stereo_unc.inference.range import search_range, working_pair
 from stereo_unc.inference.sgbm import model_prior, right_disparity
+from stereo_unc.inference.tiling import maps_maybe_banded
 from stereo_unc.lite.census import to_float
 from stereo_unc.lite.graphs import lite_spec, verify_graphs
 from stereo_unc.lite.model import LiteHybrid
@@ -83,7 +84,7 @@ class LitePredictor:
         return {"weights": self.record.name, "name": self.record.name, "sha256": self.record.sha256,
                 "family": self.family, "K": self.K, "device": self.device,
                 "calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power,
-                "format": "record", "runtime": "lite"}
+                "calibration_tail": self.calibration_tail, "format": "record", "runtime": "lite"}
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,
@@ -136,26 +137,15 @@ class LitePredictor:
         t = time.perf_counter()
         lf, rf = to_float(left), to_float(right)
         d0, valid = res.disparity, res.valid.astype(np.float32)
-        h = left.shape[0]
-        meta: dict[str, Any] = {}
         band_sums: list[dict[str, np.ndarray]] = []
-        if tile_rows and tile_rows < h:
-            from stereo_unc.inference.tiling import Band, run_bands
 
-            ov = self.tile_overlap if tile_overlap is None else tile_overlap
-
-            def band(b: Band) -> dict[str, np.ndarray]:
-                y0, y1 = b.y0, b.y1
-                band_sums.append({})
-                return self._band_maps(lf[:, y0:y1], rf[:, y0:y1], d0[y0:y1], valid[y0:y1], d_right[y0:y1],
-                                       (b.c0 - y0, b.c1 - y0), band_sums[-1])
-
-            maps = run_bands(band, h, tile_rows, overlap=ov, discrete=("components",))
-            meta["tiling"] = {"bands": len(band_sums), "core_rows": tile_rows, "overlap": ov,
-                              "method": "full-width horizontal bands, linear blend over the overlap"}
-        else:
+        def rows(y0: int, y1: int, core: tuple[int, int] | None) -> dict[str, np.ndarray]:
             band_sums.append({})
-            maps = self._band_maps(lf, rf, d0, valid, d_right, None, band_sums[-1])
+            return self._band_maps(lf[:, y0:y1], rf[:, y0:y1], d0[y0:y1], valid[y0:y1], d_right[y0:y1], core,
+                                   band_sums[-1])
+
+        ov = self.tile_overlap if tile_overlap is None else tile_overlap
+        maps, meta, _ = maps_maybe_banded(rows, left.shape[0], tile_rows, ov)
         timings["network"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = Prediction(disparity=maps["disparity"], aleatoric=maps["aleatoric"], epistemic=maps["epistemic"],

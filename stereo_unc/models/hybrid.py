@@ -120,6 +120,9 @@ class HybridConfig:
     # With it, the scale becomes per pixel: calibration_scale * V^calibration_power, V the pixel's total variance
     # (stereo_unc.mogel.rescale; ranking unchanged). Fitted on real pairs (stereo_unc.training.real_calibration).
     calibration_power: float = 0.0
+    # Then every component's alpha -> t alpha, beta -> t beta (Student-t degrees of freedom times t, same scale;
+    # stereo_unc.mogel.rescale): t < 1 gives heavier tails. Fitted with the two above on real pairs.
+    calibration_tail: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -57,8 +58,16 @@ def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int =
     return flat, torch.cat(ys), np.array(kinds), names
 
 
+def tail_grid(alpha_min: float, step: float = 0.1) -> tuple[float, ...]:
+    """The tail factors the fit may choose (stereo_unc.mogel.rescale): from the smallest multiple of ``step`` that
+    keeps a component at the alpha floor at >= 2.4 degrees of freedom (``t >= 1.2 / alpha_min``: its variance at
+    most 6 squared Student-t scales, against 2 at ``alpha_min = 2`` untailed) up to 1 (no change)."""
+    lo = math.ceil(1.2 / alpha_min / step - 1e-9) * step
+    return tuple(round(float(t), 4) for t in np.arange(lo, 1.0 + 1e-9, step)) if lo <= 1.0 else (1.0,)
+
+
 def export(weights: str, out: str | Path, scale: float, power: float, meta: dict[str, Any],
-           overwrite: bool = False) -> str:
+           overwrite: bool = False, tail: float = 1.0) -> str:
     """The weights of ``weights`` with the calibration set, saved to ``out``; returns the sha256."""
     from stereo_unc.errors import OutputExistsError
     from stereo_unc.training.checkpoint import save_atomic
@@ -69,9 +78,16 @@ def export(weights: str, out: str | Path, scale: float, power: float, meta: dict
         raise OutputExistsError(f"{out} exists; pass --overwrite to replace it")
     path = Path(weights) if Path(weights).is_file() else get_record(weights).installed_path
     src = torch.load(path, map_location="cpu", weights_only=False)
-    cfg = {**src["model_config"], "calibration_scale": float(scale), "calibration_power": float(power)}
+    cfg = {**src["model_config"], "calibration_scale": float(scale), "calibration_power": float(power),
+           "calibration_tail": float(tail)}
     save_atomic({**src, "model_config": cfg, "meta": {**(src.get("meta") or {}), "real_calibration": meta}}, out)
     return sha256_file(out)
+
+
+def _alpha_min(weights: str) -> float:
+    from stereo_unc.weights import load_weights
+
+    return float(getattr(getattr(load_weights(weights).model, "cfg", None), "alpha_min", 1.0))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -84,13 +100,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--per-scene", type=int, default=10_000)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--no-tail", action="store_true", help="fit scale and power only (tail factor 1)")
     a = ap.parse_args(argv)
     if Path(a.out).exists() and not a.overwrite:
         raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
     params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
-    cal = fit_scale_power(params, y, kinds)
-    meta = {**cal.to_dict(), "scenes": names, "split": "docs/realdev_split.md (train)", "per_scene": a.per_scene}
-    digest = export(a.weights, a.out, cal.scale, cal.power, meta, overwrite=a.overwrite)
+    tails = (1.0,) if a.no_tail else tail_grid(_alpha_min(a.weights))
+    cal = fit_scale_power(params, y, kinds, tails=tails)
+    meta = {**cal.to_dict(), "tails_searched": list(tails), "scenes": names, "split": "docs/realdev_split.md (train)",
+            "per_scene": a.per_scene}
+    digest = export(a.weights, a.out, cal.scale, cal.power, meta, overwrite=a.overwrite, tail=cal.tail)
     print(json.dumps({"sha256": digest, **meta}, indent=2))
 
 
