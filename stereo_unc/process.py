@@ -75,7 +75,11 @@ def _mallopt(param: int, value: int) -> bool:
     return fn(param, value) == 1
 
 
-def prefault_heap(nbytes: int) -> Callable[[], None]:
+#: bytes :func:`prefault_heap` pages in per ``memset`` call (the granularity at which it stops when asked)
+PREFAULT_CHUNK = 16 << 20
+
+
+def prefault_heap(nbytes: int) -> Callable[..., None]:
     """Touch ``nbytes`` of fresh heap on a background thread; the returned function waits for it and frees them.
 
     A first prediction's tensors land on fresh memory: every 4 KB page a page fault and a kernel page-zeroing
@@ -84,8 +88,11 @@ def prefault_heap(nbytes: int) -> Callable[[], None]:
     allocates the memory the prediction will need first (``malloc``, heap: below :data:`MMAP_THRESHOLD`) and lets
     a thread write it (``memset`` releases the GIL) meanwhile; once freed, it stays resident at the top of the heap
     (below :data:`TRIM_THRESHOLD`) and the network's tensors reuse it without faults. The same work, on the idle
-    core. Does nothing (returns a no-op) unless :func:`tune_malloc` is in force, or for ``nbytes`` <= 0."""
-    def nothing() -> None:
+    core. The returned function stops the thread at its next chunk (:data:`PREFAULT_CHUNK`) rather than waiting
+    for all of it (``complete=True``: waits for all): the lite runtime imports in 0.2 s, well before 2 KB per
+    pixel are paged in, and a whole-block wait cost its cold run 0.3-0.5 s. Does nothing (returns a no-op) unless
+    :func:`tune_malloc` is in force, or for ``nbytes`` <= 0."""
+    def nothing(complete: bool = False) -> None:
         return None
 
     trim = MALLOC_TUNING.get("M_TRIM_THRESHOLD", 0)  # -1: never trimmed
@@ -100,11 +107,21 @@ def prefault_heap(nbytes: int) -> Callable[[], None]:
     ptr = libc.malloc(nbytes)
     if not ptr:
         return nothing
-    worker = threading.Thread(target=ctypes.memset, args=(ptr, 0, nbytes), name="stereo-unc-prefault", daemon=True)
+    stop = threading.Event()
+
+    def touch() -> None:  # PREFAULT_CHUNK at a time, so that finish() never waits for more than one chunk
+        for off in range(0, nbytes, PREFAULT_CHUNK):
+            if stop.is_set():
+                return
+            ctypes.memset(ptr + off, 0, min(PREFAULT_CHUNK, nbytes - off))
+
+    worker = threading.Thread(target=touch, name="stereo-unc-prefault", daemon=True)
     worker.start()
     state = {"ptr": ptr}
 
-    def finish() -> None:
+    def finish(complete: bool = False) -> None:
+        if not complete:
+            stop.set()  # what is not paged in by now faults in during the prediction, as without the prefault
         worker.join()
         if state["ptr"]:
             libc.free(state["ptr"])

@@ -110,7 +110,7 @@ def test_census_bits_same_with_and_without_gradients():
 
 
 _PREFAULT = r"""
-import ctypes, json
+import ctypes, json, time
 from stereo_unc.cli import app
 
 def resident_bytes():
@@ -128,10 +128,15 @@ off()
 app.tune_malloc()
 before = resident_bytes()
 done = app.prefault_heap(256 << 20)
-done()
+done(complete=True)
 done()  # idempotent
+t0 = time.perf_counter()
+early = app.prefault_heap(2 << 30)
+early()  # stops at the thread's next chunk instead of paging in 2 GB first
+stopped_s = time.perf_counter() - t0
 after = resident_bytes()
-print(json.dumps({"grew": after - before, "free_in_heap": libc.mallinfo2().fordblks, "off_is_noop": off() is None}))
+print(json.dumps({"grew": after - before, "free_in_heap": libc.mallinfo2().fordblks, "off_is_noop": off() is None,
+                  "stopped_s": stopped_s}))
 """
 
 
@@ -143,6 +148,7 @@ def test_prefaulted_heap_stays_resident_for_the_first_tensors():
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["grew"] >= 200 << 20  # written by the thread: resident now
     assert got["free_in_heap"] >= 250 << 20  # freed into the heap, not given back: the next tensors reuse it
+    assert got["stopped_s"] < 0.5  # 2 GB would take 1-2 s to page in
 
 
 def test_prefault_size_from_the_png_header(tmp_path):
@@ -151,7 +157,8 @@ def test_prefault_size_from_the_png_header(tmp_path):
 
     p = tmp_path / "l.png"
     write_png(p, np.zeros((40, 50, 3), np.uint8))
-    assert prefault_bytes(str(p), "default", "cpu") == PREFAULT_BYTES_PER_PX * 40 * 50
+    assert prefault_bytes(str(p), "default", "cpu") == PREFAULT_BYTES_PER_PX["torch"] * 40 * 50
+    assert prefault_bytes(str(p), "default", "cpu", "lite") == PREFAULT_BYTES_PER_PX["lite"] * 40 * 50
     assert prefault_bytes(str(p), "sgbm", "cpu") == 0 and prefault_bytes(str(p), "default", "cuda") == 0
     assert prefault_bytes(str(tmp_path), "default", "cpu") == 0  # a directory, a glob: not worth guessing
     (tmp_path / "x.jpg").write_bytes(b"\xff\xd8\xff" + bytes(40))

@@ -55,7 +55,8 @@ def predict(
     from stereo_unc.process import prefault_heap, settle_gc
 
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
-    heap_ready = prefault_heap(prefault_bytes(left, weights, device))
+    heap_ready = prefault_heap(prefault_bytes(left, weights, device, _runtime_guess(runtime, weights, device, amp,
+                                                                                    batch)))
     if pairs is None and (threads is None or threads > 1):  # the first pair's SGBM work on the idle core too
         from stereo_unc.inference.early import calib_ndisp
         from stereo_unc.inference.early import start as start_early  # (stereo_unc.inference.early)
@@ -145,15 +146,30 @@ def predict(
 #: images that would want four times that (they are tiled, and their bands map their own memory). The default's
 #: cold 741x497 predict peaks at 0.63 GB RSS without it; 800 B/px is reused in full (the same peak and fault
 #: count), while the 2400 B/px sized for the older, larger footprint raised the peak to 1.2 GB and the faults
-#: from 140 k to 280 k (and a larger process also takes longer to end: ~0.1 s per GB)
-PREFAULT_BYTES_PER_PX = 800
+#: from 140 k to 280 k (and a larger process also takes longer to end: ~0.1 s per GB). The lite runtime peaks at
+#: ~2.2 KB/px (cv2.dnn keeps each graph's layer outputs): 2000 B/px took its cold run from 1.88-2.02 s (800 B/px)
+#: and 1.93-2.21 s (none) to 1.70-1.84 s, three interleaved runs each
+PREFAULT_BYTES_PER_PX = {"torch": 800, "lite": 2000}
 PREFAULT_MAX_BYTES = 900 << 20
 
 
-def prefault_bytes(left: str | None, weights: str, device: str) -> int:
+def _runtime_guess(runtime: str, weights: str, device: str, amp: bool, batch: int) -> str:
+    """The runtime ``predict`` will choose (stereo_unc.lite.select.choose_runtime), "torch" where that refuses
+    (the command reports the refusal itself, later, as one line)."""
+    from stereo_unc.errors import StereoUncError
+    from stereo_unc.lite.select import choose_runtime
+
+    try:
+        return choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
+    except StereoUncError:
+        return "torch"
+
+
+def prefault_bytes(left: str | None, weights: str, device: str, runtime: str = "torch") -> int:
     """How much heap to page in ahead of the first prediction (stereo_unc.process.prefault_heap): from the PNG
     header of ``left`` when it is one PNG file (0 for anything else, SGBM and other devices, and large images),
-    at most :data:`PREFAULT_MAX_BYTES` and an eighth of the memory available now."""
+    :data:`PREFAULT_BYTES_PER_PX` of the ``runtime`` per pixel, at most :data:`PREFAULT_MAX_BYTES` and an eighth
+    of the memory available now."""
     if not left or weights == "sgbm" or device != "cpu":
         return 0
     try:
@@ -166,7 +182,7 @@ def prefault_bytes(left: str | None, weights: str, device: str) -> int:
     import struct
 
     w, h = struct.unpack(">II", head[16:24])
-    want = PREFAULT_BYTES_PER_PX * w * h
+    want = PREFAULT_BYTES_PER_PX.get(runtime, PREFAULT_BYTES_PER_PX["torch"]) * w * h
     if want > 4 * PREFAULT_MAX_BYTES:
         return 0
     want = min(want, PREFAULT_MAX_BYTES)
