@@ -274,3 +274,22 @@ def test_the_memory_plan_sizes_lite_by_its_own_footprint(predictors):
     w, h = 2964, 1988
     assert estimate_memory(lite, w, h, 256) - estimate_memory(ref, w, h, 256) == \
         pytest.approx((LITE_HYBRID_BYTES - CUE_HYBRID_BYTES) * w * h, rel=1e-6)
+
+
+def test_auto_takes_torch_for_an_image_lite_would_tile(tmp_path, demo_pair, cli, predictors):
+    """--runtime auto runs lite while the image fits whole, torch once lite would need row bands (or would not fit):
+    at the same budget lite's bands are 2.4x shorter and may lose context."""
+    from stereo_unc.inference.run import PredictOptions, estimate_memory
+    from stereo_unc.lite.select import lite_would_tile
+
+    lp, rp = _write_pair(tmp_path, demo_pair)  # 300x200
+    ref, lite = predictors
+    gb = (estimate_memory(ref, 300, 200) + estimate_memory(lite, 300, 200)) / 2 / 2**30  # torch fits whole, lite not
+    assert not lite_would_tile(lite, [lp], PredictOptions(out_dir=tmp_path, max_memory_gb=4.0))
+    assert lite_would_tile(lite, [lp], PredictOptions(out_dir=tmp_path, max_memory_gb=gb))
+    for budget, want in ((gb, "torch"), (4.0, "lite")):
+        out = tmp_path / want
+        rc, _, err = cli(["predict", str(lp), str(rp), "-o", str(out), "--threads", "1", "--max-memory", f"{budget}"])
+        assert rc == 0, err
+        side = json.loads((out / "moto_left.json").read_text())
+        assert side["weights"]["runtime"] == want

@@ -66,7 +66,7 @@ def predict(
         from stereo_unc.errors import StereoUncError
         from stereo_unc.inference import pairs as P
         from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
-        from stereo_unc.lite.select import choose_runtime
+        from stereo_unc.lite.select import choose_runtime, lite_would_tile
 
         chosen = choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
         if chosen == "lite":  # numpy + OpenCV only: torch is never imported (stereo_unc.lite)
@@ -98,6 +98,10 @@ def predict(
                               batch=batch, process_timings=process)
         t = time.perf_counter()
         predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
+        if chosen == "lite" and runtime == "auto" and lite_would_tile(predictor, [a for a, _ in todo], opts):
+            from stereo_unc.inference.predictor import Predictor as TorchPredictor  # images this size: torch
+
+            predictor = TorchPredictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
         process["load"] = time.perf_counter() - t
         settle_gc()  # imports and weights done (stereo_unc.process.quiet_gc)
         heap_ready()  # before any pair is decoded: the first tensors reuse the paged-in heap

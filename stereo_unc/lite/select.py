@@ -2,11 +2,15 @@
 
 ``auto`` takes the lite runtime (stereo_unc.lite) when the weights name a record with a ``[lite]`` table whose model
 it implements and whose graph files are installed, on ``--device cpu``, without ``--amp`` and without ``--batch`` > 1
-(the lite runtime runs pairs one at a time); else the torch predictor. ``lite`` refuses with one line where auto
+(the lite runtime runs pairs one at a time), and (:func:`lite_would_tile`) when no pair needs tiling under the lite
+runtime's memory estimate; else the torch predictor. ``lite`` refuses with one line where auto
 would not take it.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
 
 from stereo_unc.errors import OptionError, WeightsError
 
@@ -58,3 +62,22 @@ def choose_runtime(runtime: str, weights: str, device: str = "cpu", amp: bool = 
     if runtime == "lite":
         raise OptionError(f"--runtime lite: {why} (use --runtime torch or auto)")
     return "torch"
+
+
+def lite_would_tile(predictor: Any, lefts: list[Path], opts: Any) -> bool:
+    """Whether any of these left images would be run in row bands by the lite ``predictor`` under ``opts``' memory
+    budget (stereo_unc.inference.run.check_memory, from the headers only), or not fit at all. ``predict --runtime
+    auto`` then takes torch: lite needs ~2.2 KB per pixel against torch's 0.9, so its bands are smaller and pay more
+    overlap, and they may get less context than the model's overlap (2964x1988 at 4 GB: 16 bands of 128 rows with
+    144 rows of overlap, 63 s, against torch's 4 bands of 512 rows with 192, 35 s). Import time does not matter at
+    that size."""
+    from stereo_unc.errors import ResourceError
+    from stereo_unc.inference.run import check_memory
+
+    for left in lefts:
+        try:
+            if check_memory(predictor, Path(left), opts) is not None:
+                return True
+        except ResourceError:
+            return True
+    return False
