@@ -16,10 +16,17 @@ _POOL: dict[int, ThreadPoolExecutor] = {}
 
 
 def workers() -> int:
-    """Threads for the chunked numpy work: OpenCV's thread count (``--threads``), at most 2 (the VM's cores)."""
+    """Threads for the chunked numpy work: OpenCV's thread count (``--threads``, else the cores it found), at most
+    the CPUs this process may run on."""
+    import os
+
     import cv2
 
-    return max(1, min(2, cv2.getNumThreads()))
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(cpus, cv2.getNumThreads()))
 
 
 def map_chunks(fn: Callable[[S], T], items: Sequence[S]) -> list[T]:
