@@ -8,6 +8,7 @@ torch predictor (:mod:`stereo_unc.inference.predictor`, which re-exports them) a
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -103,3 +104,19 @@ def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
     out.occlusion = up(pred.occlusion)
     out.valid = None if pred.valid is None else up(pred.valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
     return out
+
+
+def finish_prediction(pred: Prediction, md: int, meta: dict[str, Any], size: tuple[int, int], sx: float,
+                      timings: dict[str, float], t_all: float, described: dict[str, Any]) -> Prediction:
+    """The last steps of a predictor's ``predict`` (both runtimes): the range guard (:func:`_keep_in_range`, doubt
+    from ``meta["range"]``), back to the input ``size`` (W, H) when the pair ran at a reduced scale (``sx`` != 1),
+    the total time since ``t_all`` (perf_counter), and ``meta``, the rounded ``timings`` and the predictor's
+    description into ``pred.meta``."""
+    _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
+    if sx != 1.0:
+        pred = _upscale(pred, size[0], size[1], sx)
+    timings["total"] = time.perf_counter() - t_all
+    pred.meta.update(meta)
+    pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
+    pred.meta["predictor"] = described
+    return pred

@@ -25,6 +25,7 @@ from stereo_unc.inference.prediction import (  # noqa: F401  (re-exported: their
     _summary,
     _upscale,
     check_pair,
+    finish_prediction,
 )
 from stereo_unc.inference.range import (  # noqa: F401  (re-exported: the range estimate's old home)
     MIN_SIZE,
@@ -214,14 +215,8 @@ class Predictor:
         given = self._given(l0, r0, left, md, max_disp, sx)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap, given=given)
-        _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
-        if scale != 1.0:
-            pred = _upscale(pred, W, H, sx)
-        timings["total"] = time.perf_counter() - t_all
-        pred.meta.update(meta)
-        pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
-        pred.meta["predictor"] = self.describe()
-        return pred
+        return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
+                                 self.describe())
 
     def _exposure(self, left: np.ndarray, right: np.ndarray, meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         """Under-exposed pairs brought up by one common gain (stereo_unc.inference.exposure), noted in ``meta``."""

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from stereo_unc.errors import OptionError, WeightsError
-from stereo_unc.inference.prediction import Prediction, _keep_in_range, _summary, _upscale, check_pair
+from stereo_unc.inference.prediction import Prediction, _summary, check_pair, finish_prediction
 from stereo_unc.inference.range import search_range, working_pair
 from stereo_unc.inference.sgbm import model_prior, right_disparity
 from stereo_unc.inference.tiling import maps_maybe_banded
@@ -110,14 +110,8 @@ class LitePredictor:
         md = search_range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
-        _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
-        if scale != 1.0:
-            pred = _upscale(pred, W, H, sx)
-        timings["total"] = time.perf_counter() - t_all
-        pred.meta.update(meta)
-        pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
-        pred.meta["predictor"] = self.describe()
-        return pred
+        return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
+                                 self.describe())
 
     def predict_many(self, lefts: list[np.ndarray], rights: list[np.ndarray],
                      max_disp: int | None = None) -> list[Prediction]:
