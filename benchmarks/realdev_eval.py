@@ -66,7 +66,10 @@ def score_one(pred: Any, gt: np.ndarray) -> dict[str, Any]:
         u = uncertainty_for_image(disp, gt, pred.aleatoric, pred.epistemic, pred.params, curves=False)
         rec["spearman"] = u["total"]["spearman"]
         rec["ause_epe"] = u["total"]["ause_epe"]
-        rec["mean_total"] = float(np.nanmean(pred.aleatoric + pred.epistemic))
+        total = pred.aleatoric + pred.epistemic
+        rec["mean_total"] = float(np.nanmean(total))
+        rec["mean_std"] = float(np.nanmean(np.sqrt(total)))  # px: less ruled by the few largest variances
+        rec["median_total"] = float(np.nanmedian(total))
         if "predictive" in u:
             rec["cov68"] = u["predictive"]["coverage@0.68"]
             rec["cov95"] = u["predictive"]["coverage@0.95"]
@@ -129,7 +132,8 @@ def main() -> None:
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    keys = ("epe", "bad3", "spearman", "ause_epe", "cov68", "cov95", "nll", "mean_total", "seconds")
+    keys = ("epe", "bad3", "spearman", "ause_epe", "cov68", "cov95", "nll", "mean_total", "mean_std", "median_total",
+            "seconds")
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in rows:
         groups.setdefault((r["weights"], r["corrupt"] or "clean", r["kind"]), []).append(r)
@@ -155,12 +159,12 @@ def table(summary: list[dict[str, Any]]) -> str:
         return "" if v is None else f"{v:.{nd}f}"
 
     lines = ["| weights | corrupt | data | n | EPE | bad-3 % | worst EPE / SGBM | Spearman | AUSE-EPE | cov68 | cov95 "
-             "| mean var | s/pair |", "|" + "---|" * 13]
+             "| mean var | mean std | median var | s/pair |", "|" + "---|" * 15]
     for r in summary:
         lines.append(f"| {r['weights']} | {r['corrupt']} | {r['kind']} | {r['scenes']} | {f(r['epe'])} | "
                      f"{f(r['bad3'], 2)} | {f(r['worst_epe_ratio_vs_sgbm'], 2)} | {f(r['spearman'])} | "
                      f"{f(r['ause_epe'])} | {f(r['cov68'])} | {f(r['cov95'])} | {f(r['mean_total'], 2)} | "
-                     f"{f(r['seconds'], 2)} |")
+                     f"{f(r.get('mean_std'), 2)} | {f(r.get('median_total'), 2)} | {f(r['seconds'], 2)} |")
     return "\n".join(lines) + "\n"
 
 
