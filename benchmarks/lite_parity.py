@@ -1,6 +1,7 @@
 """The lite runtime (stereo_unc.lite) against the torch predictor on real scenes: are they the same answer?
 
-    python benchmarks/lite_parity.py [--split val|train|all] [--fixtures] [--corrupt dark:5] [--threads 2] [--json OUT]
+    python benchmarks/lite_parity.py [--split val|train|all] [--fixtures] [--corrupt dark:5] [--threads 2] \\
+        [--json OUT [--overwrite]]
 
 For every scene of the real-dev split (docs/realdev_split.md; KITTI at max_disp 192 as ``realdev_eval.py`` runs
 it, Middlebury with the predictor's own range) and optionally the shared fixtures, it runs the default weights
@@ -58,7 +59,10 @@ def main() -> None:
     ap.add_argument("--corrupt", default=None, help="one corruption KIND:SEVERITY applied to both views")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     a = ap.parse_args()
+    if a.json and Path(a.json).exists() and not a.overwrite:
+        raise SystemExit(f"error: {a.json} exists; pass --overwrite to replace it")
     ref, lite = Predictor("default", threads=a.threads), LitePredictor("default", threads=a.threads)
     parts = split(a.root)
     scenes = [(s.kind, s.name, s.load) for key in (("train", "val") if a.split == "all" else (a.split,))
@@ -89,7 +93,7 @@ def main() -> None:
         from stereo_unc.io.atomic import atomic_write_text
 
         atomic_write_text(a.json, json.dumps({"split": a.split, "corrupt": a.corrupt, "rows": rows, "worst": worst},
-                                             indent=1) + "\n", overwrite=True)
+                                             indent=1) + "\n", overwrite=a.overwrite)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from stereo_unc.errors import InvalidInputError, OptionError
+from stereo_unc.lite.moments import check_calibration
 
 __all__ = [
     "ALPHA_MAX",
@@ -184,13 +185,8 @@ def total_variance(params: MoGParams) -> Tensor:
     return (params.p * params.beta / (params.alpha - 1.0) * (1.0 + 1.0 / params.nu)).sum(-1)
 
 
-def _check_calibration(s: float, power: float, tail: float = 1.0) -> None:
-    if not (s > 0 and math.isfinite(s)):
-        raise OptionError(f"calibration scale must be a positive finite number, got {s}")
-    if not (math.isfinite(power) and power > -0.5):
-        raise OptionError(f"calibration power must be a finite number > -0.5, got {power}")
-    if not (tail > 0 and math.isfinite(tail)):
-        raise OptionError(f"calibration tail must be a positive finite number, got {tail}")
+#: the calibration's argument checks, shared with the torch-free runtime (which cannot import this module)
+_check_calibration = check_calibration
 
 
 def _tail_factor(alpha: Tensor, tail: float) -> Tensor:

@@ -110,7 +110,7 @@ def test_census_bits_same_with_and_without_gradients():
 
 
 _PREFAULT = r"""
-import ctypes, json, time
+import ctypes, json
 from stereo_unc.cli import app
 
 def resident_bytes():
@@ -130,13 +130,13 @@ before = resident_bytes()
 done = app.prefault_heap(256 << 20)
 done(complete=True)
 done()  # idempotent
-t0 = time.perf_counter()
+r0 = resident_bytes()
 early = app.prefault_heap(2 << 30)
 early()  # stops at the thread's next chunk instead of paging in 2 GB first
-stopped_s = time.perf_counter() - t0
+early_grew = resident_bytes() - r0
 after = resident_bytes()
 print(json.dumps({"grew": after - before, "free_in_heap": libc.mallinfo2().fordblks, "off_is_noop": off() is None,
-                  "stopped_s": stopped_s}))
+                  "early_grew": early_grew}))
 """
 
 
@@ -148,7 +148,7 @@ def test_prefaulted_heap_stays_resident_for_the_first_tensors():
     got = json.loads(r.stdout.strip().splitlines()[-1])
     assert got["grew"] >= 200 << 20  # written by the thread: resident now
     assert got["free_in_heap"] >= 250 << 20  # freed into the heap, not given back: the next tensors reuse it
-    assert got["stopped_s"] < 0.5  # 2 GB would take 1-2 s to page in
+    assert got["early_grew"] < 1 << 30  # stopped well before its 2 GB were paged in
 
 
 def test_prefault_size_from_the_png_header(tmp_path):

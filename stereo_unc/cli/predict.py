@@ -52,23 +52,29 @@ def predict(
     """Predict disparity, aleatoric / epistemic uncertainty and the component map; write raw and coloured files."""
     t_cmd = time.perf_counter()
     startup = process_age()
+    from stereo_unc.errors import StereoUncError
+    from stereo_unc.lite.select import choose_runtime
     from stereo_unc.process import prefault_heap, settle_gc
 
+    refused: StereoUncError | None = None  # reported as one line inside the try below
+    try:
+        chosen = choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
+    except StereoUncError as e:
+        chosen, refused = "torch", e
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
-    heap_ready = prefault_heap(prefault_bytes(left, weights, device, _runtime_guess(runtime, weights, device, amp,
-                                                                                    batch)))
+    heap_ready = prefault_heap(prefault_bytes(left, weights, device, chosen))
     if pairs is None and (threads is None or threads > 1):  # the first pair's SGBM work on the idle core too
         from stereo_unc.inference.early import calib_ndisp
         from stereo_unc.inference.early import start as start_early  # (stereo_unc.inference.early)
 
         start_early(left, right, weights, max_disp if max_disp is not None else calib_ndisp(calib), scale, threads)
     try:
-        from stereo_unc.errors import StereoUncError
         from stereo_unc.inference import pairs as P
         from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
-        from stereo_unc.lite.select import choose_runtime, lite_would_tile
+        from stereo_unc.lite.select import lite_would_tile
 
-        chosen = choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
+        if refused is not None:
+            raise refused
         if chosen == "lite":  # numpy + OpenCV only: torch is never imported (stereo_unc.lite)
             from stereo_unc.lite.predictor import LitePredictor as Predictor
         else:
@@ -155,18 +161,6 @@ def predict(
 #: and 1.93-2.21 s (none) to 1.70-1.84 s, three interleaved runs each
 PREFAULT_BYTES_PER_PX = {"torch": 800, "lite": 2000}
 PREFAULT_MAX_BYTES = 900 << 20
-
-
-def _runtime_guess(runtime: str, weights: str, device: str, amp: bool, batch: int) -> str:
-    """The runtime ``predict`` will choose (stereo_unc.lite.select.choose_runtime), "torch" where that refuses
-    (the command reports the refusal itself, later, as one line)."""
-    from stereo_unc.errors import StereoUncError
-    from stereo_unc.lite.select import choose_runtime
-
-    try:
-        return choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
-    except StereoUncError:
-        return "torch"
 
 
 def prefault_bytes(left: str | None, weights: str, device: str, runtime: str = "torch") -> int:

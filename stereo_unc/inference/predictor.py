@@ -222,11 +222,9 @@ class Predictor:
         """Under-exposed pairs brought up by one common gain (stereo_unc.inference.exposure), noted in ``meta``."""
         if not self.exposure:
             return left, right
-        from stereo_unc.inference.exposure import normalise_exposure
+        from stereo_unc.inference.exposure import exposure_into_meta
 
-        left, right, g = normalise_exposure(left, right)
-        meta["exposure"] = g.record()
-        return left, right
+        return exposure_into_meta(left, right, meta)
 
     @staticmethod
     def _range(left: np.ndarray, right: np.ndarray, max_disp: int | None, sx: float, meta: dict[str, Any]) -> int:

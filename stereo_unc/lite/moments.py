@@ -63,7 +63,8 @@ class PixelMoments:
 
 
 def check_calibration(scale: float, power: float, tail: float = 1.0) -> None:
-    """stereo_unc.mogel._check_calibration, plus the tail factor (a positive finite number)."""
+    """The calibration's arguments (stereo_unc.mogel.rescale; mogel uses this same check): a positive finite scale,
+    a finite power > -1/2, a positive finite tail factor."""
     if not (scale > 0 and math.isfinite(scale)):
         raise OptionError(f"calibration scale must be a positive finite number, got {scale}")
     if not (math.isfinite(power) and power > -0.5):

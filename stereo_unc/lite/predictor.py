@@ -103,10 +103,9 @@ class LitePredictor:
         sx = W / left.shape[1]
         t = time.perf_counter()
         if self.exposure:
-            from stereo_unc.inference.exposure import normalise_exposure
+            from stereo_unc.inference.exposure import exposure_into_meta
 
-            left, right, g = normalise_exposure(left, right)
-            meta["exposure"] = g.record()
+            left, right = exposure_into_meta(left, right, meta)
         md = search_range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
