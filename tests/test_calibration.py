@@ -90,8 +90,14 @@ def test_predictor_applies_the_scale(tmp_path, small_pair):
     left, right, _ = small_pair
     a, b = (Predictor(str(p), threads=1).predict(left, right, max_disp=32) for p in paths)
     assert np.array_equal(a.disparity, b.disparity)
-    np.testing.assert_allclose(b.aleatoric, 4 * a.aleatoric, rtol=1e-5)
-    np.testing.assert_allclose(b.epistemic, 4 * a.epistemic, rtol=1e-5)
+
+    def unbounded(pred, v):  # undo the range bound V c / (V + c) of prediction._bound_variance
+        c = pred.meta["variance_bound"]["max_px2"]
+        f = c / (c - (pred.aleatoric.astype(np.float64) + pred.epistemic))  # = (V + c) / c, >= 1
+        return v * f
+
+    np.testing.assert_allclose(unbounded(b, b.aleatoric), 4 * unbounded(a, a.aleatoric), rtol=1e-4)
+    np.testing.assert_allclose(unbounded(b, b.epistemic), 4 * unbounded(a, a.epistemic), rtol=1e-4)
     assert Predictor(str(paths[1]), threads=1).describe()["calibration_scale"] == 2.0
 
 

@@ -254,6 +254,34 @@ def test_outputs_never_leave_the_searched_range():
     assert q.meta["range_guard"]["clamped_pixels"] == 1
 
 
+def test_variances_stay_within_what_the_searched_range_allows():
+    """Popoviciu: nothing on [0, md] has a variance above md^2 / 4; the bound keeps the ranking and the
+    aleatoric / epistemic ratio, leaves small variances nearly alone, and stands aside when the range is doubted."""
+    from stereo_unc.inference.prediction import Prediction, _bound_variance
+
+    v = np.array([[0.5, 10.0, 100.0, 1e3, 1e5, 1e8]], np.float32)
+    p = Prediction(disparity=np.ones_like(v), aleatoric=0.25 * v, epistemic=0.75 * v)
+    _bound_variance(p, 64, doubt=False)
+    c = 64 * 64 / 4
+    t = p.total
+    assert (t < c).all() and (t <= v).all() and (t >= np.minimum(v, c) / 2).all()
+    assert (np.diff(t[0]) > 0).all()  # ranking kept
+    np.testing.assert_allclose(p.aleatoric / t, 0.25, rtol=1e-5)
+    assert abs(t[0, 0] - 0.5) / 0.5 < 1e-3 and abs(t[0, 2] - 100) / 100 < 0.1  # V <= c / 9: within 10 %
+    assert p.meta["variance_bound"] == {"max_px2": c, "above_quarter_px": 3}
+    q = Prediction(disparity=np.ones_like(v), aleatoric=0.25 * v, epistemic=0.75 * v)
+    _bound_variance(q, 64, doubt=True)
+    assert np.array_equal(q.total, v) and q.meta["variance_bound"]["max_px2"] is None
+
+
+def test_predict_reports_bounded_variances(small_pair):
+    from stereo_unc.inference.predictor import Predictor
+
+    left, right, _ = small_pair
+    pred = Predictor("default", threads=1).predict(left, right, max_disp=32)
+    assert float(pred.total.max()) < 32 * 32 / 4 == pred.meta["variance_bound"]["max_px2"]
+
+
 def test_exported_cue_weights_load_and_predict(tmp_path, small_pair):
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.cue_fit import SOURCE, export

@@ -1,6 +1,7 @@
 """What a prediction returns, and the torch-free steps that finish one (shared by both runtimes).
 
-:class:`Prediction` (per-pixel maps and ``meta``), the range guard :func:`_keep_in_range`, the image-level MoG-EL
+:class:`Prediction` (per-pixel maps and ``meta``), the range guard :func:`_keep_in_range` and variance bound
+:func:`_bound_variance`, the image-level MoG-EL
 summary :func:`_summary` and :func:`_upscale` of a reduced-scale prediction need only numpy and OpenCV, so the
 torch predictor (:mod:`stereo_unc.inference.predictor`, which re-exports them) and the torch-free runtime
 (:mod:`stereo_unc.lite`) share them.
@@ -27,8 +28,9 @@ class Prediction:
     """Per-pixel outputs at the input resolution (float32 unless noted) and metadata.
 
     ``aleatoric`` / ``epistemic``: the per-pixel responsibility-weighted variances of stereo_unc.mogel.moments
-    (px^2); ``components``: argmax_k p_k (int16); ``occlusion``: probability in [0, 1]. Maps a model cannot
-    produce are None (e.g. SGBM has no uncertainty; the hybrid models predict no occlusion).
+    (px^2), brought within the searched range's bound by :func:`_bound_variance`; ``components``: argmax_k
+    p_k (int16); ``occlusion``: probability in [0, 1]. Maps a model cannot produce are None (e.g. SGBM has no
+    uncertainty; the hybrid models predict no occlusion).
     ``params``: the MoG-EL parameters (torch, CPU) when asked for with ``keep_params=True`` (torch runtime
     only).
     """
@@ -65,8 +67,8 @@ def check_pair(left: np.ndarray, right: np.ndarray) -> None:
 def _keep_in_range(pred: Prediction, md: int, doubt: bool) -> None:
     """Outputs never leave the searched range [0, md]: larger disparities are clamped to md, and there (and, when
     the range itself is in doubt, wherever the answer lies in the top eighth of the range) the epistemic
-    variance is raised to at least ``(excess + md / 8)^2``, so those pixels show as uncertain. Recorded in
-    ``meta["range_guard"]``."""
+    variance is raised to at least ``(excess + md / 8)^2``, so those pixels show as uncertain (before
+    :func:`_bound_variance`, which keeps them near the top of the map). Recorded in ``meta["range_guard"]``."""
     d = pred.disparity
     over = d > md
     near = (d > 0.875 * md) if doubt else np.zeros_like(over)
@@ -80,6 +82,33 @@ def _keep_in_range(pred: Prediction, md: int, doubt: bool) -> None:
     if pred.epistemic is not None:
         floor = ((excess + md / 8.0) ** 2).astype(np.float32)
         pred.epistemic = np.where(flag, np.maximum(pred.epistemic, floor), pred.epistemic).astype(np.float32)
+
+
+def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
+    """Variance maps brought within what the searched range allows: ``V -> V c / (V + c)`` with ``c = md^2 / 4``.
+
+    The Student-t mixture of Eq. ``uncertainty`` lives on the whole real line, and with heavy tails (alpha near
+    its floor, the calibration's tail factor) its variance can exceed anything a disparity in the searched range
+    [0, md] can have: by Popoviciu's inequality no distribution on an interval of length ``md`` has a variance
+    above ``md^2 / 4``. The outputs never leave that range (:func:`_keep_in_range`), so a reported variance above
+    it describes mass where the answer is known not to be, and a mean over pixels then follows a few such
+    values. The smooth minimum ``1 / V' = 1 / V + 1 / c`` keeps ``V'`` below both ``V`` and ``c``, above
+    ``min(V, c) / 2``, within 10 % of ``V`` wherever ``V <= c / 9`` (std <= md / 6), and strictly increasing in
+    ``V``, so the ranking of uncertainties (Spearman, AUSE) is unchanged. Aleatoric and epistemic are scaled
+    by the same factor, so their ratio is kept. When the range itself is in doubt (``meta["range"]["doubt"]``)
+    the answer may lie outside it, and nothing is bounded. The predictive distribution (``params``, intervals,
+    NLL) is not changed. Recorded in ``meta["variance_bound"]``."""
+    if pred.aleatoric is None or pred.epistemic is None:
+        return
+    c = float(md) * float(md) / 4.0
+    if doubt or c <= 0.0:
+        pred.meta["variance_bound"] = {"max_px2": None, "why": "range in doubt" if doubt else "empty range"}
+        return
+    v = pred.aleatoric.astype(np.float64) + pred.epistemic.astype(np.float64)
+    f = c / (v + c)
+    pred.aleatoric = (pred.aleatoric * f).astype(np.float32)
+    pred.epistemic = (pred.epistemic * f).astype(np.float32)
+    pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
 
 
 def _summary(band_sums: list[dict[str, np.ndarray]]) -> dict[str, Any]:
@@ -109,10 +138,12 @@ def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
 def finish_prediction(pred: Prediction, md: int, meta: dict[str, Any], size: tuple[int, int], sx: float,
                       timings: dict[str, float], t_all: float, described: dict[str, Any]) -> Prediction:
     """The last steps of a predictor's ``predict`` (both runtimes): the range guard (:func:`_keep_in_range`, doubt
-    from ``meta["range"]``), back to the input ``size`` (W, H) when the pair ran at a reduced scale (``sx`` != 1),
-    the total time since ``t_all`` (perf_counter), and ``meta``, the rounded ``timings`` and the predictor's
-    description into ``pred.meta``."""
-    _keep_in_range(pred, md, bool(meta.get("range", {}).get("doubt", False)))
+    from ``meta["range"]``), the variance bound of that range (:func:`_bound_variance`), back to the input
+    ``size`` (W, H) when the pair ran at a reduced scale (``sx`` != 1), the total time since ``t_all``
+    (perf_counter), and ``meta``, the rounded ``timings`` and the predictor's description into ``pred.meta``."""
+    doubt = bool(meta.get("range", {}).get("doubt", False))
+    _keep_in_range(pred, md, doubt)
+    _bound_variance(pred, md, doubt)
     if sx != 1.0:
         pred = _upscale(pred, size[0], size[1], sx)
     timings["total"] = time.perf_counter() - t_all
