@@ -41,6 +41,8 @@ from stereo_unc.io.tiff import encode_tiff
 
 FORMATS = ("kitti-png", "tiff", "npy")
 UNITS_VAR = "px^2 (variance of the disparity, pixels squared)"
+#: the variance maps are bounded by the searched range (stereo_unc.inference.prediction._bound_variance)
+BOUND_NOTE = ", times c / (V + c) with V their sum and c = max_disp^2 / 4 (the sidecar's variance_bound)"
 #: zlib level and row filter of the colourised PNGs and the panel (see the module docstring)
 PNG_COMPRESSION = 3
 PNG_FILTER = "none"
@@ -196,10 +198,10 @@ def _map_jobs(o: PairOutputs, files: dict[str, Path]) -> dict[str, Callable[[], 
         jobs["disparity_npy"] = lambda: encode_npy(_f32(o.disparity))
     if o.aleatoric is not None:
         jobs["aleatoric_tiff"] = tiff(o.aleatoric, "aleatoric uncertainty: sum_k p_k beta_k / (alpha_k - 1), per "
-                                      "pixel", UNITS_VAR)
+                                      f"pixel{BOUND_NOTE}", UNITS_VAR)
     if o.epistemic is not None:
         jobs["epistemic_tiff"] = tiff(o.epistemic, "epistemic uncertainty: sum_k p_k beta_k / (nu_k (alpha_k - 1)), "
-                                      "per pixel", UNITS_VAR)
+                                      f"per pixel{BOUND_NOTE}", UNITS_VAR)
     if o.components is not None:
         comp_map = o.components
         jobs["components_png"] = lambda: encode_png(np.clip(comp_map, 0, 255).astype(np.uint8))
