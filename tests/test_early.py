@@ -30,6 +30,8 @@ def test_a_filed_sgbm_result_is_taken_once_and_only_for_its_own_inputs(small_pai
     assert ahead.pending()
     other = sgbm(left, right, 48, pad_left=True)  # other settings: computed, the filed one stays
     assert ahead.pending() and not _same(other.raw, filed.raw)
+    assert sgbm(left, right, 32, pad_left=True, pad_fill="noise") is not filed  # another padding: computed
+    assert ahead.pending()
     assert sgbm(left, right, 32, pad_left=True) is filed  # taken
     assert not ahead.pending()
     again = sgbm(left, right, 32, pad_left=True)  # computed: the same values
@@ -48,7 +50,7 @@ def test_a_failed_result_is_recomputed_by_the_caller(small_pair):
     def boom():
         raise RuntimeError("failed on the early thread")
 
-    k = ahead.key("sgbm", (left, right), 32, False)
+    k = ahead.key("sgbm", (left, right), 32, False, "black")
     assert ahead.compute(k, boom) is None
     assert ahead.pending()
     got = sgbm(left, right, 32)  # the filed None: computed here

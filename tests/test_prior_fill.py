@@ -42,6 +42,31 @@ def test_padded_sgbm_matches_in_the_left_band():
     assert np.isfinite(padded.disparity).all()
 
 
+def test_noise_padding_keeps_dark_flat_regions_out_of_the_padding():
+    """Black padding wins for a dark, flat left band (SGBM puts ~max disparity there, into the padding); the seeded
+    noise padding matches nothing, and elsewhere both agree and the pattern is the same every call."""
+    from stereo_unc.inference.sgbm import pad_columns
+
+    left, right, d = _shifted_pair(h=96, w=256, d=12)
+    rng = np.random.default_rng(1)
+    left, right = left.copy(), right.copy()  # a dark, flat region with each view's own sensor noise
+    left[:, :64] = np.clip(6 + rng.normal(0, 4, (96, 64, 3)), 0, 255).astype(np.uint8)
+    right[:, :52] = np.clip(6 + rng.normal(0, 4, (96, 52, 3)), 0, 255).astype(np.uint8)
+    x = np.arange(256)[None, :].repeat(96, 0)
+    black = sgbm(left, right, 64, pad_left=True)
+    noise = sgbm(left, right, 64, pad_left=True, pad_fill="noise")
+    band = (slice(8, -8), slice(8, 56))
+    assert (black.raw[band] > x[band] + 1).mean() > 0.2  # matched into the black padding: d > x
+    assert np.nanmax(black.raw[band]) >= 60
+    assert not (noise.raw[band] > x[band] + 1).any()  # no match lands in the noise
+    rest = (slice(8, -8), slice(100, -8))
+    assert np.nanmedian(np.abs(noise.raw[rest] - black.raw[rest])) == 0.0
+    assert np.array_equal(pad_columns(right, 64, "noise"), pad_columns(right, 64, "noise"))
+    assert np.array_equal(pad_columns(right, 64, "noise")[:, 64:], right)
+    c = classical_prior(HybridConfig(sgbm_pad=True, pad_fill="noise"), left, right, 64)
+    assert np.array_equal(c.disparity, noise.disparity)
+
+
 def test_classical_prior_follows_the_config():
     left, right, _ = _shifted_pair()
     a = classical_prior(HybridConfig(sgbm_pad=True), left, right, 48)

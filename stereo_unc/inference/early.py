@@ -84,7 +84,8 @@ def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | 
         if max_disp is None and est is None:
             return
         md = range_levels(est, left.shape[1], max_disp, sx, {})
-        sgbm_ahead(left, right, md, pad_left=bool(cfg.get("sgbm_pad", False)))
+        sgbm_ahead(left, right, md, pad_left=bool(cfg.get("sgbm_pad", False)),
+                   pad_fill=str(cfg.get("pad_fill", "black")))
         if cfg.get("cue_head"):
             right_disparity_ahead(left, right, md)
         if cfg.get("cue_blend") and cfg.get("cue_alt") == "comparator":  # Predictor.prior_for's comparator

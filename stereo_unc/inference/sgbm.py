@@ -5,8 +5,11 @@ size 3, P1 = 8 * 3 * bs^2, P2 = 32 * 3 * bs^2, uniqueness 10, speckle window 100
 disp12MaxDiff 1, numDisparities = max_disp rounded up to a multiple of 16.
 
 ``pad_left=True`` (used by model priors, never by the comparator): OpenCV leaves the leftmost numDisparities
-columns invalid; padding both views on the left with that many black columns lets SGBM match there too
-(disparities larger than x land in the black padding and lose).
+columns invalid; padding both views on the left with that many columns lets SGBM match there too (disparities
+larger than x land in the padding and should lose). ``pad_fill``: what the right view's padding holds. "black"
+(zeros, as every model before 2026-12-20 was trained with) can win for dark, flat regions, most of all in dark
+or noisy pairs: SGBM then puts near-maximal disparities into the left band. "noise" (a fixed, seeded uniform
+pattern, the same for every pair of one height) matches nothing consistently, so matches into it lose.
 """
 
 from __future__ import annotations
@@ -20,6 +23,10 @@ from stereo_unc.evaluation.metrics import kitti_fill
 from stereo_unc.inference import ahead
 
 BLOCK_SIZE = 3
+#: what the right view's left padding holds with ``pad_left`` (see the module docstring)
+PAD_FILLS = ("black", "noise")
+#: seed of the "noise" padding: fixed, so a pair's prior never depends on anything but the pair
+PAD_SEED = 20261220
 
 
 @dataclass(frozen=True)
@@ -37,23 +44,39 @@ def num_disparities(max_disp: int) -> int:
     return max(16, int(np.ceil(max_disp / 16.0)) * 16)
 
 
-def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: bool = False) -> SGBMResult:
+def sgbm(left: np.ndarray, right: np.ndarray, max_disp: int = 192, pad_left: bool = False,
+         pad_fill: str = "black") -> SGBMResult:
     """Run SGBM on a uint8 RGB pair [H,W,3] and return raw, validity and filled disparity (float32).
 
     A result computed ahead for the same pair and settings (stereo_unc.inference.ahead) is taken instead."""
-    return _SGBM(left, right, num_disparities(max_disp), bool(pad_left))
+    return _SGBM(left, right, num_disparities(max_disp), bool(pad_left), _check_fill(pad_fill))
 
 
-def sgbm_ahead(left: np.ndarray, right: np.ndarray, max_disp: int, pad_left: bool = False) -> SGBMResult | None:
+def sgbm_ahead(left: np.ndarray, right: np.ndarray, max_disp: int, pad_left: bool = False,
+               pad_fill: str = "black") -> SGBMResult | None:
     """:func:`sgbm` computed now and filed for a later call with the same arguments (stereo_unc.inference.ahead)."""
-    return _SGBM.ahead(left, right, num_disparities(max_disp), bool(pad_left))
+    return _SGBM.ahead(left, right, num_disparities(max_disp), bool(pad_left), _check_fill(pad_fill))
 
 
-def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool) -> SGBMResult:
+def _check_fill(pad_fill: str) -> str:
+    if pad_fill not in PAD_FILLS:
+        raise ValueError(f"pad_fill must be one of {', '.join(PAD_FILLS)}, got {pad_fill!r}")
+    return pad_fill
+
+
+def pad_columns(image: np.ndarray, nd: int, fill: str) -> np.ndarray:
+    """``image`` [H,W,C] uint8 with ``nd`` columns added on the left: zeros ("black") or the fixed seeded uniform
+    pattern ("noise", :data:`PAD_SEED`; the same for every image of one height and channel count)."""
+    if fill == "black":
+        return cv2.copyMakeBorder(image, 0, 0, nd, 0, cv2.BORDER_CONSTANT, value=0)
+    pad = np.random.default_rng(PAD_SEED).integers(0, 256, (image.shape[0], nd, image.shape[2]), dtype=np.uint8)
+    return np.ascontiguousarray(np.concatenate([pad, image], axis=1))
+
+
+def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool, pad_fill: str = "black") -> SGBMResult:
     if pad_left:
-        pad = (0, 0, nd, 0)
-        lp = cv2.copyMakeBorder(left, *pad, cv2.BORDER_CONSTANT, value=0)
-        rp = cv2.copyMakeBorder(right, *pad, cv2.BORDER_CONSTANT, value=0)
+        lp = pad_columns(left, nd, "black")  # the left view's padding is cut off again: never matched against
+        rp = pad_columns(right, nd, pad_fill)
         raw = np.ascontiguousarray(sgbm_raw(lp, rp, nd)[:, nd:])
     else:
         raw = sgbm_raw(left, right, nd)
@@ -62,11 +85,11 @@ def _sgbm(left: np.ndarray, right: np.ndarray, nd: int, pad_left: bool) -> SGBMR
 
 
 def model_prior(left: np.ndarray, right: np.ndarray, max_disp: int, sgbm_pad: bool = False,
-                pad_untrusted: bool = False) -> SGBMResult:
+                pad_untrusted: bool = False, pad_fill: str = "black") -> SGBMResult:
     """The SGBM prior of an SGBM-prior model (stereo_unc.models.hybrid.classical_prior, which calls this; no torch
-    needed): :func:`sgbm` with ``pad_left=sgbm_pad``, and with ``pad_untrusted`` the padded band's matches (the
-    leftmost numDisparities columns) kept in ``disparity`` but not ``valid``."""
-    res = sgbm(left, right, max_disp, pad_left=sgbm_pad)
+    needed): :func:`sgbm` with ``pad_left=sgbm_pad`` and ``pad_fill``, and with ``pad_untrusted`` the padded band's
+    matches (the leftmost numDisparities columns) kept in ``disparity`` but not ``valid``."""
+    res = sgbm(left, right, max_disp, pad_left=sgbm_pad, pad_fill=pad_fill)
     if sgbm_pad and pad_untrusted:
         valid = res.valid.copy()
         valid[:, : num_disparities(max_disp)] = False

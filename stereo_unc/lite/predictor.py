@@ -124,7 +124,8 @@ class LitePredictor:
         """Prior, forward and moments (whole image or row bands); Predictor._run + _finish."""
         cfg = self.model.cfg
         t = time.perf_counter()
-        res = model_prior(left, right, md, sgbm_pad=bool(cfg.sgbm_pad), pad_untrusted=bool(cfg.pad_untrusted))
+        res = model_prior(left, right, md, sgbm_pad=bool(cfg.sgbm_pad), pad_untrusted=bool(cfg.pad_untrusted),
+                          pad_fill=str(getattr(cfg, "pad_fill", "black")))
         d_right = right_disparity(left, right, md)
         timings["sgbm"] = time.perf_counter() - t
         t = time.perf_counter()

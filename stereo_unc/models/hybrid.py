@@ -62,6 +62,9 @@ class HybridConfig:
     # reaches into black padding and the left-right check has nothing to verify against) are kept as d0 but
     # marked not valid, so the residual there is free and the hole-filling inputs ignore them.
     pad_untrusted: bool = False
+    # With sgbm_pad: what the right view's padding holds, "black" or "noise" (stereo_unc.inference.sgbm.PAD_FILLS):
+    # black padding can win in dark, flat regions and fill the left band with near-maximal disparities.
+    pad_fill: str = "black"
     # Hole-filling inputs: per pixel, the nearest valid prior value to the left and to the right along the row,
     # and the distances to them (4 extra input channels, appended last).
     fill_features: bool = False
@@ -286,6 +289,8 @@ class HybridStereo(nn.Module):
         self.cfg = cfg
         if cfg.unc_branch and cfg.head_full:
             raise ValueError("unc_branch and head_full are alternatives: choose one")
+        if cfg.pad_fill not in ("black", "noise"):  # stereo_unc.inference.sgbm.PAD_FILLS
+            raise ValueError(f"pad_fill must be 'black' or 'noise', got {cfg.pad_fill!r}")
         self.coarse = CoarseMatcher(cfg) if cfg.prior != "sgbm" else None
         ncost = 2 * cfg.radius + 1
         self.refine = RefineUNet(cfg, mog=not cfg.unc_branch)
@@ -565,7 +570,8 @@ def classical_prior(cfg: HybridConfig, left: np.ndarray, right: np.ndarray, max_
     matches stay in ``disparity`` but are not ``valid``)."""
     from stereo_unc.inference.sgbm import model_prior
 
-    return model_prior(left, right, max_disp, sgbm_pad=cfg.sgbm_pad, pad_untrusted=cfg.pad_untrusted)
+    return model_prior(left, right, max_disp, sgbm_pad=cfg.sgbm_pad, pad_untrusted=cfg.pad_untrusted,
+                       pad_fill=cfg.pad_fill)
 
 
 def prior_tensors(cfg: HybridConfig, left: np.ndarray, right: np.ndarray,
