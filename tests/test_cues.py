@@ -283,6 +283,7 @@ def test_predict_reports_bounded_variances(small_pair):
     assert float(pred.total.max()) < 32 * 32 / 4 == pred.meta["variance_bound"]["max_px2"]
     half = pr.predict(left, right, max_disp=32, scale=0.5)  # 16 levels at half size, maps in input px^2
     assert float(half.total.max()) < half.meta["variance_bound"]["max_px2"] == 16 * 16 / 4 * 4
+    assert half.meta["range_guard"]["max_disp"] == 32 == half.meta["max_disp"]
 
 
 def test_exported_cue_weights_load_and_predict(tmp_path, small_pair):

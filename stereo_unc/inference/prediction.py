@@ -146,9 +146,11 @@ def finish_prediction(pred: Prediction, md: int, meta: dict[str, Any], size: tup
     _bound_variance(pred, md, doubt)
     if sx != 1.0:
         pred = _upscale(pred, size[0], size[1], sx)
-        vb = pred.meta.get("variance_bound", {})
+        vb, rg = pred.meta.get("variance_bound", {}), pred.meta.get("range_guard", {})
         if vb.get("max_px2") is not None:  # in px^2 of the input, as the maps are
             vb["max_px2"] = round(vb["max_px2"] * sx * sx, 3)
+        if "max_disp" in rg:  # in px of the input, as the disparities are
+            rg["max_disp"] = round(rg["max_disp"] * sx, 3)
     timings["total"] = time.perf_counter() - t_all
     pred.meta.update(meta)
     pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}
