@@ -37,6 +37,9 @@ def predict(
     mask_occluded: bool = typer.Option(False, "--mask-occluded", help="Write occluded pixels as 'no value'."),
     confidence_density: float = typer.Option(None, "--confidence-density", help="Keep this fraction (0-1] of "
                                              "the most confident pixels, the rest 'no value'."),
+    interval: list[float] = typer.Option([], "--interval", help="Also write the half-width (px) of the central "
+                                         "predictive interval at this level, e.g. 0.68 (repeatable; MoG-EL "
+                                         "weights, torch runtime; several seconds per level and megapixel)."),
     calib: str = typer.Option(None, "--calib", help="Middlebury calib.txt: writes depth (m) TIFF and a PLY."),
     focal: float = typer.Option(None, "--focal", help="Focal length in px (with --baseline, instead of --calib)."),
     baseline: float = typer.Option(None, "--baseline", help="Baseline in metres (with --focal)."),
@@ -59,6 +62,12 @@ def predict(
     refused: StereoUncError | None = None  # reported as one line inside the try below
     try:
         chosen = choose_runtime(runtime, weights, device=device, amp=amp, batch=batch)
+        if interval and chosen == "lite":  # the intervals solve the mixture from its parameters (torch)
+            if runtime == "lite":
+                from stereo_unc.errors import OptionError
+
+                raise OptionError("--interval needs the torch runtime (use --runtime torch or auto)")
+            chosen = "torch"
     except StereoUncError as e:
         chosen, refused = "torch", e
     # page in the first prediction's memory on the idle core while torch imports (see prefault_heap)
@@ -70,6 +79,7 @@ def predict(
         start_early(left, right, weights, max_disp if max_disp is not None else calib_ndisp(calib), scale, threads)
     try:
         from stereo_unc.inference import pairs as P
+        from stereo_unc.inference.intervals import check_levels
         from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
         from stereo_unc.lite.select import lite_would_tile
 
@@ -101,9 +111,13 @@ def predict(
                               mask_occluded=mask_occluded, confidence_density=confidence_density, calib=cal,
                               focal=focal, baseline_m=baseline, doffs=doffs, overwrite=overwrite,
                               skip_existing=skip_existing, fail_fast=fail_fast, max_memory_gb=max_memory, tile=tile,
-                              batch=batch, process_timings=process)
+                              batch=batch, process_timings=process, intervals=check_levels(interval))
         t = time.perf_counter()
         predictor = Predictor(weights, device=device, threads=threads, downsample=downsample, amp=amp)
+        if opts.intervals and not predictor.K:
+            from stereo_unc.errors import OptionError
+
+            raise OptionError(f"--interval needs MoG-EL weights (a predictive distribution); {weights} has none")
         if chosen == "lite" and runtime == "auto" and lite_would_tile(predictor, [a for a, _ in todo], opts):
             from stereo_unc.inference.predictor import Predictor as TorchPredictor  # images this size: torch
 

@@ -32,7 +32,8 @@ class Prediction:
     p_k (int16); ``occlusion``: probability in [0, 1]. Maps a model cannot produce are None (e.g. SGBM has no
     uncertainty; the hybrid models predict no occlusion).
     ``params``: the MoG-EL parameters (torch, CPU) when asked for with ``keep_params=True`` (torch runtime
-    only).
+    only). ``intervals``: level name ("68") -> half-width ``q`` (px) of the central predictive interval
+    ``disparity -+ q`` when asked for with ``intervals=`` (torch runtime only; stereo_unc.inference.intervals).
     """
 
     disparity: np.ndarray
@@ -43,6 +44,7 @@ class Prediction:
     valid: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     params: mogel.MoGParams | None = None
+    intervals: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def total(self) -> np.ndarray | None:
@@ -132,6 +134,7 @@ def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
     out.components = None if pred.components is None else up(pred.components, cv2.INTER_NEAREST)
     out.occlusion = up(pred.occlusion)
     out.valid = None if pred.valid is None else up(pred.valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
+    out.intervals = {k: up(v) * sx for k, v in pred.intervals.items()}
     return out
 
 

@@ -94,6 +94,8 @@ class Predictor:
         self.calibration_power = float(getattr(getattr(self.model, "cfg", None), "calibration_power", 0.0))
         #: then alpha -> t alpha, beta -> t beta (heavier tails for t < 1; mogel.rescale)
         self.calibration_tail = float(getattr(getattr(self.model, "cfg", None), "calibration_tail", 1.0))
+        self._levels: tuple[float, ...] = ()  # interval levels of the predict() call under way
+        self._interval_s = 0.0  # seconds it spent on them
         self.exposure = exposure and self.model is not None
 
     @property
@@ -192,12 +194,29 @@ class Predictor:
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,
-                tile_overlap: int | None = None) -> Prediction:
+                tile_overlap: int | None = None, intervals: tuple[float, ...] = ()) -> Prediction:
         """Disparity and uncertainty for one pair (uint8 RGB [H,W,3]).
 
         ``tile_rows``: run the network on full-width bands of this many rows (plus ``tile_overlap`` rows of
         context on each side, default :attr:`tile_overlap`) and blend them (stereo_unc.inference.tiling), to
-        bound memory on large images."""
+        bound memory on large images. ``intervals``: levels (0-1) whose central predictive interval half-widths
+        go into ``Prediction.intervals`` (stereo_unc.inference.intervals; MoG-EL weights only, several seconds
+        per level at 741x497 on 2 cores)."""
+        if intervals:
+            from stereo_unc.inference.intervals import check_levels
+
+            intervals = check_levels(intervals)
+            if not self.K:
+                raise OptionError(f"--interval needs MoG-EL weights (a predictive distribution); "
+                                  f"{self.loaded.name} has none")
+        self._levels = tuple(intervals)
+        try:
+            return self._predict(left, right, max_disp, scale, keep_params, tile_rows, tile_overlap)
+        finally:
+            self._levels = ()
+
+    def _predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None, scale: float,
+                 keep_params: bool, tile_rows: int | None, tile_overlap: int | None) -> Prediction:
         self._check(left, right)
         if not (0.05 <= scale <= 1.0):
             raise OptionError(f"--scale must be in [0.05, 1], got {scale}")
@@ -309,20 +328,34 @@ class Predictor:
             alpha_min = float(self.model.cfg.alpha_min)
             maps.update(self._moment_maps(lambda r0, r1: interpolate_rows(half, (h, w), r0, r1), h, w, core, sums,
                                           alpha_min))
-            if keep_params:
+            if keep_params or self._levels:
                 full = F.interpolate(half, size=(h, w), mode="bilinear", align_corners=False)
                 k = self.K
                 full[:, 2 * k : 3 * k] = mogel.alpha_floor_raw(full[:, 2 * k : 3 * k], alpha_min)
-                raw = torch.cat([out["disp"][i : i + 1, None].float(), full], 1)[0].permute(1, 2, 0)
-                maps["_raw"] = raw.cpu().numpy()
+                self._keep_raw(maps, torch.cat([out["disp"][i : i + 1, None].float(), full], 1)[0].permute(1, 2, 0),
+                               keep_params)
         elif self.K and "mog_raw" in out:
             raw = out["mog_raw"][i].float()
             nchw = raw.permute(2, 0, 1)[None, 1:]
             maps.update(self._moment_maps(lambda r0, r1: nchw[..., r0:r1, :], raw.shape[0], raw.shape[1], core,
                                           sums))
-            if keep_params:
-                maps["_raw"] = raw.cpu().numpy()
+            self._keep_raw(maps, raw, keep_params)
         return maps
+
+    def _keep_raw(self, maps: dict[str, np.ndarray], raw: torch.Tensor, keep_params: bool) -> None:
+        """From one band's raw MoG-EL output [H,W,1+4K]: the interval half-width maps ``halfwidth:LEVEL`` that
+        ``predict(intervals=...)`` asked for (stereo_unc.inference.intervals), and with ``keep_params`` the raw
+        output itself (``_raw``, activated in :meth:`_finish`)."""
+        if self._levels:
+            from stereo_unc.inference.intervals import half_widths
+
+            t = time.perf_counter()
+            hw = half_widths(raw.cpu(), self.K, self._levels, self.calibration_scale, self.calibration_power,
+                             self.calibration_tail)
+            maps.update({f"halfwidth:{k}": v for k, v in hw.items()})
+            self._interval_s += time.perf_counter() - t
+        if keep_params:
+            maps["_raw"] = raw.cpu().numpy()
 
     def _moment_maps(self, rows: Callable[[int, int], torch.Tensor], h: int, w: int, core: tuple[int, int] | None,
                      sums: dict[str, np.ndarray], alpha_min: float = 1.0) -> dict[str, np.ndarray]:
@@ -386,8 +419,11 @@ class Predictor:
             return self._band_maps(lt[..., y0:y1, :], rt[..., y0:y1, :], md, pr, core, keep_params, band_sums[-1])
 
         ov = self.tile_overlap if tile_overlap is None else tile_overlap
+        self._interval_s = 0.0
         maps, meta, _ = maps_maybe_banded(rows, left.shape[0], tile_rows, ov, discrete=("components", "_raw"))
-        timings["network"] = time.perf_counter() - t
+        timings["network"] = time.perf_counter() - t - self._interval_s
+        if self._levels:
+            timings["intervals"] = self._interval_s
         return self._finish(maps, band_sums, meta, keep_params, timings, time.perf_counter())
 
     def _sgbm(self, left: np.ndarray, right: np.ndarray, md: int, timings: dict[str, float], t: float) -> Prediction:
@@ -412,7 +448,8 @@ class Predictor:
         """Maps -> Prediction with the image-level summary and notes."""
         pred = Prediction(disparity=maps["disparity"], occlusion=maps.get("occlusion"),
                           aleatoric=maps.get("aleatoric"), epistemic=maps.get("epistemic"),
-                          components=maps.get("components"), meta=meta)
+                          components=maps.get("components"), meta=meta,
+                          intervals={k.split(":", 1)[1]: v for k, v in maps.items() if k.startswith("halfwidth:")})
         notes = [] if "occlusion" in maps else ["this model predicts no occlusion"]
         if pred.aleatoric is not None:
             pred.meta["summary"] = _summary(band_sums)

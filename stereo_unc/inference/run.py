@@ -53,6 +53,7 @@ class PredictOptions:
     max_memory_gb: float | None = None  # None: $STEREO_UNC_MAX_MEMORY_GB, else min(4 GB, available now)
     tile: int | None = None  # force tiling in bands of this many rows
     batch: int = 1  # pairs per network pass (same-size pairs only)
+    intervals: tuple[float, ...] = ()  # levels of the central predictive intervals to write (torch runtime)
     command: str = field(default_factory=lambda: " ".join(shlex.quote(a) for a in sys.argv))
     #: once-per-process seconds put first in every pair's ``timings_s`` (the CLI's: ``startup``, from the process
     #: start to the command, ``imports`` of the inference stack, ``load`` of the weights)
@@ -255,8 +256,13 @@ def check_memory(predictor: Predictor | LitePredictor, left_path: Path, opts: Pr
     whole = WHOLE_IMAGE_BYTES * w * h * (opts.scale * opts.scale)  # the image's own maps, beside every band
     slack = KEPT_HEAP_SLACK if kept_heap() else 1.0
 
+    whole += 4 * len(opts.intervals) * w * h * (opts.scale * opts.scale)
+
     def need(width: int, height: int) -> int:
         band = estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
+        if opts.intervals:  # each band's raw MoG-EL output at full resolution, and its half-width maps
+            band += int((4 * (4 * max(1, predictor.K) + 1) + 4 * len(opts.intervals)) * width * height
+                        * opts.scale * opts.scale)
         return band if height >= h else int(band * slack + whole)
 
     if opts.tile:
@@ -359,8 +365,10 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
     read seconds) already computed by a batch."""
     if done is None:
         left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
+        extra = {"intervals": opts.intervals} if opts.intervals else {}  # the torch runtime's (cli/predict.py)
         pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
-                                 tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None)
+                                 tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None,
+                                 **extra)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)
@@ -377,6 +385,8 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
             ranges[k] = _range(a)
     if depth is not None:
         ranges["depth_m"] = _range(depth)
+    for k, hw in pred.intervals.items():
+        ranges[f"halfwidth{k}"] = _range(hw)
     rec: dict[str, Any] = {
         "stereo_unc_version": __version__,
         "inputs": {"left": str(left_path), "right": str(right_path), "size": [left.shape[1], left.shape[0]]},
@@ -385,14 +395,15 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
                     "max_disp_source": pred.meta.get("max_disp_source"), "scale": opts.scale,
                     "downsample": predictor.downsample, "formats": list(opts.formats),
                     "mask_occluded": opts.mask_occluded, "confidence_density": opts.confidence_density,
-                    "calib": bool(opts.calib)},
+                    "calib": bool(opts.calib), "intervals": list(opts.intervals)},
         "command": opts.command,
         "timings_s": {**{k: round(v, 4) for k, v in (opts.process_timings or {}).items()}, "read": round(t_read, 4),
                       **pred.meta.get("timings_s", {})},
         "outputs": pred.meta.get("outputs", []),
         "notes": pred.meta.get("notes", []),
         "units": {"disparity": "px, left view, +inf = no value", "aleatoric": "px^2", "epistemic": "px^2",
-                  "depth": "m"},
+                  "depth": "m", **({"halfwidth": "px: disparity -+ q is the central predictive interval"}
+                                   if pred.intervals else {})},
         "value_ranges": ranges,
         "sparsity": sparse_info,
         "tiling": pred.meta.get("tiling"),
@@ -405,7 +416,8 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
         rec["summary"] = pred.meta["summary"]
     outs = PairOutputs(stem=stem, disparity=disp, left=left, aleatoric=pred.aleatoric, epistemic=pred.epistemic,
                        components=pred.components, occlusion=pred.occlusion, depth=depth, points=points,
-                       formats=opts.formats, sidecar=rec, max_disp=pred.meta.get("max_disp"))
+                       formats=opts.formats, sidecar=rec, max_disp=pred.meta.get("max_disp"),
+                       intervals=pred.intervals)
     t = time.perf_counter()
     files = write_pair_outputs(outs, opts.out_dir, overwrite=opts.overwrite)
     rec["timings_s"]["write"] = round(time.perf_counter() - t, 4)
@@ -467,7 +479,7 @@ def _predict_chunk(predictor: Predictor | LitePredictor, chunk: list[tuple[tuple
             pair_opts = dataclasses.replace(opts, overwrite=True)
         todo.append((i, lp, rp, stem, pair_opts))
     loaded: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
-    if len(todo) > 1 and opts.scale == 1.0:
+    if len(todo) > 1 and opts.scale == 1.0 and not opts.intervals:  # intervals: one pair at a time
         for i, lp, rp, _, po in todo:
             try:
                 left, right, tile, t_read = load_pair(predictor, lp, rp, po)

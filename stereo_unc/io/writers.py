@@ -65,6 +65,7 @@ class PairOutputs:
     occlusion: np.ndarray | None = None
     depth: np.ndarray | None = None  # metres, NaN = no value
     points: np.ndarray | None = None  # [M, 6] xyz (m) + rgb
+    intervals: dict[str, np.ndarray] = field(default_factory=dict)  # level name ("68") -> half-width (px)
     formats: tuple[str, ...] = ()
     sidecar: dict[str, Any] = field(default_factory=dict)
     max_disp: float | None = None
@@ -99,6 +100,8 @@ def plan_outputs(o: PairOutputs, out_dir: Path) -> dict[str, Path]:
         files["depth_tiff"] = f"{s}_depth.tiff"
     if o.points is not None:
         files["points_ply"] = f"{s}_points.ply"
+    for k in o.intervals:
+        files[f"halfwidth{k}_tiff"] = f"{s}_halfwidth{k}.tiff"
     return {k: out_dir / v for k, v in files.items()}
 
 
@@ -212,6 +215,9 @@ def _map_jobs(o: PairOutputs, files: dict[str, Path]) -> dict[str, Callable[[], 
     if o.points is not None:
         pts = o.points
         jobs["points_ply"] = lambda: _ply_bytes(pts)
+    for k, hw in o.intervals.items():
+        jobs[f"halfwidth{k}_tiff"] = tiff(hw, f"half-width q of the central {k} % predictive interval disparity -+ q "
+                                          "of the calibrated Student-t mixture (stereo_unc.mogel.interval)", "px")
     return jobs
 
 
