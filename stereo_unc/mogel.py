@@ -523,6 +523,74 @@ INTERVAL_RTOL: float = 1e-12
 INTERVAL_MAX_ITER: int = 100
 
 
+def _check_level(level: float) -> float:
+    if not (0.0 < float(level) < 1.0):
+        raise OptionError(f"interval level must lie strictly between 0 and 1, got {level}")
+    return float(level)
+
+
+def _components(params: MoGParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Student-t scale, degrees of freedom and responsibility of every component, float64 ``[targets, K]``."""
+    K = params.K  # noqa: N806
+    return (params.scale().double().cpu().numpy().reshape(-1, K), params.df().double().cpu().numpy().reshape(-1, K),
+            params.p.double().cpu().numpy().reshape(-1, K))
+
+
+def _half_width(s: np.ndarray, df: np.ndarray, p: np.ndarray, level: float) -> np.ndarray:
+    """``q`` with ``S(q) = sum_k p_k 2 T_{df_k}(-q / s_k) = 1 - level`` per row of ``[n, M]`` arrays (the solver
+    of :func:`interval`; ``p`` may sum to less than 1 when components were left out)."""
+    from scipy.special import gammaln, ndtri, stdtr
+
+    log_target = math.log1p(-level)
+    # log(2 * Student-t density normaliser / s): -dS/dq = sum_k p_k exp(logc_k - (df+1)/2 log1p(z^2/df))
+    logc = math.log(2.0) + gammaln((df + 1.0) / 2.0) - gammaln(df / 2.0) - 0.5 * np.log(df * math.pi)
+    logc = logc - np.log(s)
+    n = p.shape[0]
+    # start: p-weighted geometric mean of the components' quantiles, each from Wallace's (1959)
+    # normal-to-t approximation t ~ sqrt(df (exp(w^2 / df) - 1)), w = z (8 df + 3) / (8 df + 1)
+    zq = ndtri(0.5 + level / 2.0)
+    w = zq * (8.0 * df + 3.0) / (8.0 * df + 1.0)
+    with np.errstate(over="ignore"):
+        t2 = df * np.expm1(np.minimum(w * w / df, 700.0))
+    # expm1 underflows for huge df or a level near 0: the normal limit t^2 -> w^2, floored (a start value only)
+    t2 = np.maximum(np.where(t2 > 0, t2, w * w), 1e-300)
+    log_qk = np.log(s) + 0.5 * np.log(t2)
+    q = np.exp((p * log_qk).sum(1))
+    lo_b = np.zeros(n)
+    hi_b = np.full(n, np.inf)
+    prev_h = np.full(n, np.inf)
+    active = np.arange(n)
+    with np.errstate(all="ignore"):  # inf/0 cases are handled by the safeguards below
+        for _ in range(INTERVAL_MAX_ITER):
+            if active.size == 0:
+                break
+            full = active.size == n  # avoid copying the [N, K] arrays while nothing has converged
+            qa = q[active]
+            sa, dfa, pa, lca = (s, df, p, logc) if full else (s[active], df[active], p[active], logc[active])
+            z = qa[:, None] / sa
+            tail = 2.0 * (pa * stdtr(dfa, -z)).sum(1)
+            dens = (pa * np.exp(lca - 0.5 * (dfa + 1.0) * np.log1p(z * z / dfa))).sum(1)
+            h = np.log(tail) - log_target  # decreasing in q
+            done = np.abs(h) <= INTERVAL_TOL
+            lo_a = np.where(h > 0, qa, lo_b[active])
+            hi_a = np.where(h < 0, qa, hi_b[active])
+            # Newton in u = log q on log S(u): d log S / du = -q dens / tail
+            slope = -qa * dens / tail
+            q_new = qa * np.exp(-h / slope)
+            absh = np.abs(h)
+            bad = ~np.isfinite(q_new) | (q_new <= lo_a) | (q_new >= hi_a)
+            bad |= absh > 0.5 * prev_h[active]
+            q_bis = np.where(np.isfinite(hi_a), np.where(lo_a > 0, np.sqrt(lo_a * hi_a), 0.25 * hi_a), 4.0 * qa)
+            q_new = np.where(bad, q_bis, q_new)
+            prev_h[active] = absh
+            done |= np.abs(q_new - qa) <= INTERVAL_RTOL * qa
+            q[active] = np.where(done, qa, q_new)
+            lo_b[active] = lo_a
+            hi_b[active] = hi_a
+            active = active[~done]
+    return q
+
+
 def interval(params: MoGParams, level: float) -> tuple[Tensor, Tensor]:
     """Central predictive interval ``(lo, hi)``, each ``[...]``, of the Student-t mixture at ``level``.
 
@@ -538,66 +606,43 @@ def interval(params: MoGParams, level: float) -> tuple[Tensor, Tensor]:
     :data:`INTERVAL_TOL`, :data:`INTERVAL_RTOL`, :data:`INTERVAL_MAX_ITER`; only unconverged targets are
     re-evaluated. Student-t CDF: :func:`scipy.special.stdtr`, float64 on the CPU; no gradient.
     """
-    from scipy.special import gammaln, ndtri, stdtr
-
-    if not (0.0 < float(level) < 1.0):
-        raise OptionError(f"interval level must lie strictly between 0 and 1, got {level}")
-    level = float(level)
-    log_target = math.log1p(-level)
+    level = _check_level(level)
     with torch.no_grad():
         lead = tuple(params.gamma.shape[:-1])
-        K = params.K  # noqa: N806
-        s = params.scale().double().cpu().numpy().reshape(-1, K)
-        df = params.df().double().cpu().numpy().reshape(-1, K)
-        p = params.p.double().cpu().numpy().reshape(-1, K)
+        s, df, p = _components(params)
         gamma = params.gamma.double().cpu().numpy().reshape(-1)
-        # log(2 * Student-t density normaliser / s): -dS/dq = sum_k p_k exp(logc_k - (df+1)/2 log1p(z^2/df))
-        logc = math.log(2.0) + gammaln((df + 1.0) / 2.0) - gammaln(df / 2.0) - 0.5 * np.log(df * math.pi)
-        logc = logc - np.log(s)
-        n = gamma.shape[0]
-        # start: p-weighted geometric mean of the components' quantiles, each from Wallace's (1959)
-        # normal-to-t approximation t ~ sqrt(df (exp(w^2 / df) - 1)), w = z (8 df + 3) / (8 df + 1)
-        zq = ndtri(0.5 + level / 2.0)
-        w = zq * (8.0 * df + 3.0) / (8.0 * df + 1.0)
-        with np.errstate(over="ignore"):
-            t2 = df * np.expm1(np.minimum(w * w / df, 700.0))
-        # expm1 underflows for huge df or a level near 0: the normal limit t^2 -> w^2, floored (a start value only)
-        t2 = np.maximum(np.where(t2 > 0, t2, w * w), 1e-300)
-        log_qk = np.log(s) + 0.5 * np.log(t2)
-        q = np.exp((p * log_qk).sum(1))
-        lo_b = np.zeros(n)
-        hi_b = np.full(n, np.inf)
-        prev_h = np.full(n, np.inf)
-        active = np.arange(n)
-        with np.errstate(all="ignore"):  # inf/0 cases are handled by the safeguards below
-            for _ in range(INTERVAL_MAX_ITER):
-                if active.size == 0:
-                    break
-                full = active.size == n  # avoid copying the [N, K] arrays while nothing has converged
-                qa = q[active]
-                sa, dfa, pa, lca = (s, df, p, logc) if full else (s[active], df[active], p[active], logc[active])
-                z = qa[:, None] / sa
-                tail = 2.0 * (pa * stdtr(dfa, -z)).sum(1)
-                dens = (pa * np.exp(lca - 0.5 * (dfa + 1.0) * np.log1p(z * z / dfa))).sum(1)
-                h = np.log(tail) - log_target  # decreasing in q
-                done = np.abs(h) <= INTERVAL_TOL
-                lo_a = np.where(h > 0, qa, lo_b[active])
-                hi_a = np.where(h < 0, qa, hi_b[active])
-                # Newton in u = log q on log S(u): d log S / du = -q dens / tail
-                slope = -qa * dens / tail
-                q_new = qa * np.exp(-h / slope)
-                absh = np.abs(h)
-                bad = ~np.isfinite(q_new) | (q_new <= lo_a) | (q_new >= hi_a)
-                bad |= absh > 0.5 * prev_h[active]
-                q_bis = np.where(np.isfinite(hi_a), np.where(lo_a > 0, np.sqrt(lo_a * hi_a), 0.25 * hi_a), 4.0 * qa)
-                q_new = np.where(bad, q_bis, q_new)
-                prev_h[active] = absh
-                done |= np.abs(q_new - qa) <= INTERVAL_RTOL * qa
-                q[active] = np.where(done, qa, q_new)
-                lo_b[active] = lo_a
-                hi_b[active] = hi_a
-                active = active[~done]
+        q = _half_width(s, df, p, level)
         lo = (gamma - q).reshape(lead)
         hi = (gamma + q).reshape(lead)
     to = {"dtype": params.gamma.dtype, "device": params.gamma.device}
     return torch.from_numpy(lo).to(**to), torch.from_numpy(hi).to(**to)
+
+
+#: :func:`half_width` leaves out, per target, the least responsible components whose responsibilities sum to at
+#: most this: the two-sided tail mass then changes by at most this much (absolute), i.e. by <= 2e-5 of the 5 %
+#: tail of a 95 % interval, and ``q`` by about as much relatively.
+PRUNE_MASS: float = 1e-6
+
+
+def half_width(params: MoGParams, level: float, prune: float = PRUNE_MASS) -> np.ndarray:
+    """Half-width ``q`` (float64 numpy, ``[...]``) of the central interval ``gamma -+ q`` of :func:`interval`,
+    solved only over each target's most responsible components: those left out sum to at most ``prune`` (0 =
+    all ``K``, exactly :func:`interval`). Targets are grouped by how many components they keep, so the Student-t
+    CDF runs on ``[targets, M]`` arrays; the shipped default keeps ~5 of its 20 on a typical pixel."""
+    level = _check_level(level)
+    with torch.no_grad():
+        lead = tuple(params.gamma.shape[:-1])
+        s, df, p = _components(params)
+    if prune <= 0.0:
+        return _half_width(s, df, p, level).reshape(lead)
+    order = np.argsort(-p, axis=1, kind="stable")
+    p_sorted = np.take_along_axis(p, order, 1)
+    left_out = p_sorted[:, ::-1].cumsum(1)[:, ::-1]  # left_out[:, m] = mass of components m.. (by rank)
+    keep = np.maximum(1, (left_out > prune).sum(1))  # components kept per target
+    q = np.empty(p.shape[0])
+    for m in np.unique(keep):
+        rows = np.nonzero(keep == m)[0]
+        idx = order[rows, :m]
+        q[rows] = _half_width(np.take_along_axis(s[rows], idx, 1), np.take_along_axis(df[rows], idx, 1),
+                              p_sorted[rows, :m], level)
+    return q.reshape(lead)

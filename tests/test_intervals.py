@@ -28,6 +28,11 @@ def test_half_widths_are_the_mixture_intervals(small_pair):
     _, hi = mogel.interval(p.params, 0.68)
     ref = (hi - p.params.gamma[..., 0]).numpy()
     np.testing.assert_allclose(p.intervals["68"], ref, rtol=1e-4, atol=1e-4)
+    # leaving out components with <= 1e-6 of the responsibility moves q by ~1e-5 relative, never outward
+    exact, pruned = mogel.half_width(p.params, 0.95, prune=0.0), mogel.half_width(p.params, 0.95)
+    assert np.abs(pruned / exact - 1).max() < 1e-4 and (pruned <= exact * (1 + 1e-9)).all()
+    np.testing.assert_allclose(exact, (mogel.interval(p.params, 0.95)[1] - p.params.gamma[..., 0]).numpy(),
+                               rtol=1e-5, atol=1e-5)
     assert (p.intervals["95"] > p.intervals["68"]).all() and (p.intervals["68"] > 0).all()
     assert "intervals" in p.meta["timings_s"]
     # the calibration widens them: without it (scale 1, no power, no tail) they are narrower on average

@@ -4,7 +4,8 @@ The maps ``aleatoric`` / ``epistemic`` are variances; with the heavy tails of th
 (``mogel.rescale``'s power and tail) the mean variance is far larger than the squared errors (``eval``'s
 ``err²/var``), so a ``d +- z sigma`` interval is not what was calibrated. What was calibrated, and what ``eval``
 reports as coverage on real pairs, is the central interval of the predictive mixture itself: ``gamma -+ q``
-with ``S(q) = 1 - level`` (:func:`stereo_unc.mogel.interval`). :func:`half_widths` gives ``q`` per pixel.
+with ``S(q) = 1 - level`` (:func:`stereo_unc.mogel.interval`). :func:`half_widths` gives ``q`` per pixel
+(:func:`stereo_unc.mogel.half_width`).
 """
 
 from __future__ import annotations
@@ -46,15 +47,14 @@ def half_widths(raw: torch.Tensor, K: int, levels: Sequence[float], scale: float
 
     ``raw``: [H, W, 1 + 4K] raw head output (the layout of :func:`stereo_unc.mogel.activate`), activated and
     calibrated as the predictor does (:func:`stereo_unc.mogel.rescale` with ``scale``, ``power``, ``tail``),
-    then solved by :func:`stereo_unc.mogel.interval` ``ROWS`` rows at a time."""
+    then solved by :func:`stereo_unc.mogel.half_width` (components holding at most ``mogel.PRUNE_MASS`` of a
+    pixel's responsibility left out) ``ROWS`` rows at a time."""
     from stereo_unc import mogel
 
     h = raw.shape[0]
     out = {level_key(lv): np.empty(raw.shape[:2], np.float32) for lv in levels}
     for r0 in range(0, h, ROWS):
         params = mogel.rescale(mogel.activate(raw[r0 : r0 + ROWS].float(), K), scale, power, tail)
-        gamma = params.gamma[..., 0].double().numpy()
         for lv in levels:
-            _, hi = mogel.interval(params, lv)
-            out[level_key(lv)][r0 : r0 + ROWS] = (hi.numpy() - gamma).astype(np.float32)
+            out[level_key(lv)][r0 : r0 + ROWS] = mogel.half_width(params, lv).astype(np.float32)
     return out
