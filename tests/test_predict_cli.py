@@ -172,7 +172,10 @@ def test_batch_equals_one_by_one(tmp_path, tiny_checkpoint, capsys):
         a = read_pfm(tmp_path / "one" / f"p{i}_disp.pfm")
         b = read_pfm(tmp_path / "two" / f"p{i}_disp.pfm")
         assert np.abs(a - b).max() < 1e-4
+        va, vb = (read_tiff(tmp_path / d / f"p{i}_epistemic.tiff")[0] for d in ("one", "two"))
+        np.testing.assert_allclose(vb, va, rtol=1e-3, atol=1e-6)  # bounded alike (prediction.guard_range)
     rec = json.loads((tmp_path / "two" / "p0.json").read_text())
+    assert rec["variance_bound"] == json.loads((tmp_path / "one" / "p0.json").read_text())["variance_bound"]
     assert rec["weights"]["K"] == 3 and rec["batch"]["size"] == 2
     assert json.loads((tmp_path / "two" / "p2.json").read_text())["batch"] is None  # last pair alone
     assert run(base + ["-o", str(tmp_path / "bad"), "--batch", "0"]) == 2

@@ -113,6 +113,14 @@ def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
     pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
 
 
+def guard_range(pred: Prediction, md: int, meta: dict[str, Any]) -> None:
+    """The searched range's guards on one prediction at its working size (every predict path, batched too):
+    :func:`_keep_in_range` and :func:`_bound_variance`, with the doubt the range pass put in ``meta["range"]``."""
+    doubt = bool((meta.get("range") or {}).get("doubt", False))
+    _keep_in_range(pred, md, doubt)
+    _bound_variance(pred, md, doubt)
+
+
 def _summary(band_sums: list[dict[str, np.ndarray]]) -> dict[str, Any]:
     """The paper's image-level summary (Eqs. estimate_pik, epistemic) pooled over all pixels of all bands:
     pi_k = mean_i p_ik; epistemic_image = sum_k pi_k mean_i(beta_ik / (nu_ik (alpha_ik - 1))); likewise aleatoric."""
@@ -144,9 +152,7 @@ def finish_prediction(pred: Prediction, md: int, meta: dict[str, Any], size: tup
     from ``meta["range"]``), the variance bound of that range (:func:`_bound_variance`), back to the input
     ``size`` (W, H) when the pair ran at a reduced scale (``sx`` != 1), the total time since ``t_all``
     (perf_counter), and ``meta``, the rounded ``timings`` and the predictor's description into ``pred.meta``."""
-    doubt = bool(meta.get("range", {}).get("doubt", False))
-    _keep_in_range(pred, md, doubt)
-    _bound_variance(pred, md, doubt)
+    guard_range(pred, md, meta)
     if sx != 1.0:
         pred = _upscale(pred, size[0], size[1], sx)
         vb, rg = pred.meta.get("variance_bound", {}), pred.meta.get("range_guard", {})
