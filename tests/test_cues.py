@@ -269,6 +269,12 @@ def test_variances_stay_within_what_the_searched_range_allows():
     np.testing.assert_allclose(p.aleatoric / t, 0.25, rtol=1e-5)
     assert abs(t[0, 0] - 0.5) / 0.5 < 1e-3 and abs(t[0, 2] - 100) / 100 < 0.1  # V <= c / 9: within 10 %
     assert p.meta["variance_bound"] == {"max_px2": c, "above_quarter_px": 3}
+    inf = np.array([[np.inf, 1.0, np.inf]], np.float32)
+    r = Prediction(disparity=np.ones_like(inf), aleatoric=inf.copy(), epistemic=np.array([[1, np.inf, np.inf]],
+                                                                                        np.float32))
+    _bound_variance(r, 64, doubt=False)  # infinite variances become the bound itself
+    np.testing.assert_allclose(r.total, c, rtol=1e-6)
+    assert np.isfinite(r.aleatoric).all() and np.isfinite(r.epistemic).all()
     q = Prediction(disparity=np.ones_like(v), aleatoric=0.25 * v, epistemic=0.75 * v)
     _bound_variance(q, 64, doubt=True)
     assert np.array_equal(q.total, v) and q.meta["variance_bound"]["max_px2"] is None

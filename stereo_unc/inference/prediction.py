@@ -106,10 +106,17 @@ def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
     if doubt or c <= 0.0:
         pred.meta["variance_bound"] = {"max_px2": None, "why": "range in doubt" if doubt else "empty range"}
         return
-    v = pred.aleatoric.astype(np.float64) + pred.epistemic.astype(np.float64)
-    f = c / (v + c)
-    pred.aleatoric = (pred.aleatoric * f).astype(np.float32)
-    pred.epistemic = (pred.epistemic * f).astype(np.float32)
+    a, e = pred.aleatoric.astype(np.float64), pred.epistemic.astype(np.float64)
+    v = a + e
+    with np.errstate(invalid="ignore"):
+        f = c / (v + c)
+        a, e = a * f, e * f
+    inf_a, inf_e = np.isposinf(pred.aleatoric), np.isposinf(pred.epistemic)
+    if inf_a.any() or inf_e.any():  # an infinite variance (alpha at 1) is the bound itself, split between the two
+        both = inf_a & inf_e
+        a = np.where(inf_a, np.where(both, c / 2, c), np.where(inf_e, 0.0, a))
+        e = np.where(inf_e, np.where(both, c / 2, c), np.where(inf_a, 0.0, e))
+    pred.aleatoric, pred.epistemic = a.astype(np.float32), e.astype(np.float32)
     pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
 
 
