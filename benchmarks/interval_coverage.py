@@ -1,6 +1,6 @@
 """Coverage of the half-width maps that ``predict --interval`` writes, on the shared fixtures (and real-dev scenes).
 
-    python benchmarks/interval_coverage.py [--levels 0.68,0.95] [--split val] [--threads 2] [--json OUT.json]
+    python benchmarks/interval_coverage.py [--levels 0.68,0.95] [--split val] [--threads 2] [--json OUT [--overwrite]]
 
 For each pair: ``Predictor.predict(..., intervals=levels)`` as ``predict --interval`` runs it (torch runtime, KITTI
 at max_disp 192, Middlebury with its own range), then the fraction of GT pixels with |disparity - GT| <= q (the
@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -29,7 +30,10 @@ def main() -> None:
     ap.add_argument("--split", default=None, choices=("val", "train"), help="also these real-dev scenes")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     a = ap.parse_args()
+    if a.json and a.json != "-" and Path(a.json).exists() and not a.overwrite:
+        raise SystemExit(f"error: {a.json} exists; pass --overwrite to replace it")
     levels = check_levels([float(x) for x in a.levels.split(",")])
     items: list[tuple[str, str, Any]] = fixtures()
     if a.split:
@@ -56,7 +60,7 @@ def main() -> None:
         rows.append(rec)
         print(" ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in rec.items()), flush=True)
     if a.json:
-        emit_json({"levels": list(levels), "rows": rows}, a.json, overwrite=True)
+        emit_json({"levels": list(levels), "rows": rows}, a.json, overwrite=a.overwrite)
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ def test_sgbm_end_to_end(tmp_path, pair_files, capsys):
     assert d.shape == (96, 160) and np.isfinite(d).all() and (d >= 0).all()
     rec = json.loads((out / "scene_left.json").read_text())
     assert rec["weights"]["name"] == "sgbm" and rec["options"]["max_disp"] == 32
+    assert rec["variance_bound"] is None  # its left-right map ranks, it is no variance: not bounded
     assert set(rec["files"].values()) <= set(names)
 
 

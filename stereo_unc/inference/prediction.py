@@ -120,12 +120,14 @@ def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
     pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
 
 
-def guard_range(pred: Prediction, md: int, meta: dict[str, Any]) -> None:
+def guard_range(pred: Prediction, md: int, meta: dict[str, Any], variances: bool = True) -> None:
     """The searched range's guards on one prediction at its working size (every predict path, batched too):
-    :func:`_keep_in_range` and :func:`_bound_variance`, with the doubt the range pass put in ``meta["range"]``."""
+    :func:`_keep_in_range` and, when its maps are MoG-EL variances (``variances``; not SGBM's left-right ranking
+    map), :func:`_bound_variance`, with the doubt the range pass put in ``meta["range"]``."""
     doubt = bool((meta.get("range") or {}).get("doubt", False))
     _keep_in_range(pred, md, doubt)
-    _bound_variance(pred, md, doubt)
+    if variances:
+        _bound_variance(pred, md, doubt)
 
 
 def _summary(band_sums: list[dict[str, np.ndarray]]) -> dict[str, Any]:
@@ -150,23 +152,23 @@ def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
     out.occlusion = up(pred.occlusion)
     out.valid = None if pred.valid is None else up(pred.valid.astype(np.uint8), cv2.INTER_NEAREST) > 0
     out.intervals = {k: up(v) * sx for k, v in pred.intervals.items()}
+    vb, rg = out.meta.get("variance_bound", {}), out.meta.get("range_guard", {})
+    if vb.get("max_px2") is not None:  # the guards' figures in input px (px^2), as the maps are
+        vb["max_px2"] = round(vb["max_px2"] * sx * sx, 3)
+    if "max_disp" in rg:
+        rg["max_disp"] = round(rg["max_disp"] * sx, 3)
     return out
 
 
 def finish_prediction(pred: Prediction, md: int, meta: dict[str, Any], size: tuple[int, int], sx: float,
                       timings: dict[str, float], t_all: float, described: dict[str, Any]) -> Prediction:
-    """The last steps of a predictor's ``predict`` (both runtimes): the range guard (:func:`_keep_in_range`, doubt
-    from ``meta["range"]``), the variance bound of that range (:func:`_bound_variance`), back to the input
+    """The last steps of a predictor's ``predict`` (both runtimes): the range guards (:func:`guard_range`, doubt
+    from ``meta["range"]``; the variance bound for MoG-EL weights, ``described["K"]`` > 0), back to the input
     ``size`` (W, H) when the pair ran at a reduced scale (``sx`` != 1), the total time since ``t_all``
     (perf_counter), and ``meta``, the rounded ``timings`` and the predictor's description into ``pred.meta``."""
-    guard_range(pred, md, meta)
+    guard_range(pred, md, meta, variances=bool(described.get("K")))
     if sx != 1.0:
         pred = _upscale(pred, size[0], size[1], sx)
-        vb, rg = pred.meta.get("variance_bound", {}), pred.meta.get("range_guard", {})
-        if vb.get("max_px2") is not None:  # in px^2 of the input, as the maps are
-            vb["max_px2"] = round(vb["max_px2"] * sx * sx, 3)
-        if "max_disp" in rg:  # in px of the input, as the disparities are
-            rg["max_disp"] = round(rg["max_disp"] * sx, 3)
     timings["total"] = time.perf_counter() - t_all
     pred.meta.update(meta)
     pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}

@@ -300,7 +300,7 @@ class Predictor:
             timings = {"sgbm": t_sgbm / n, "network": t_net / n} if priors else {"network": t_net / n}
             pred = self._run(lefts[i], rights[i], mds[i], False, timings, batched=(out, i))
             pred.meta.update(metas[i])
-            guard_range(pred, mds[i], metas[i])  # as finish_prediction does for one pair
+            guard_range(pred, mds[i], metas[i], variances=bool(self.K))  # as finish_prediction does for one
             pred.meta["batch"] = {"size": n, "index": i, "note": "stage times are the batch's divided by its size"}
             timings["total"] = (time.perf_counter() - t_all) / n
             pred.meta["timings_s"] = {k: round(v, 4) for k, v in timings.items()}

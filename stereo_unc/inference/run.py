@@ -253,10 +253,9 @@ def check_memory(predictor: Predictor | LitePredictor, left_path: Path, opts: Pr
     if limit is None:
         return forced
 
-    whole = WHOLE_IMAGE_BYTES * w * h * (opts.scale * opts.scale)  # the image's own maps, beside every band
+    # the image's own maps (and half-width maps), beside every band
+    whole = (WHOLE_IMAGE_BYTES + 4 * len(opts.intervals)) * w * h * (opts.scale * opts.scale)
     slack = KEPT_HEAP_SLACK if kept_heap() else 1.0
-
-    whole += 4 * len(opts.intervals) * w * h * (opts.scale * opts.scale)
 
     def need(width: int, height: int) -> int:
         band = estimate_memory(predictor, width, height, opts.max_disp, opts.scale)
@@ -365,10 +364,9 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
     read seconds) already computed by a batch."""
     if done is None:
         left, right, tile, t_read = load_pair(predictor, left_path, right_path, opts)
-        extra = {"intervals": opts.intervals} if opts.intervals else {}  # the torch runtime's (cli/predict.py)
         pred = predictor.predict(left, right, max_disp=opts.max_disp, scale=opts.scale,
                                  tile_rows=tile.rows if tile else None, tile_overlap=tile.overlap if tile else None,
-                                 **extra)
+                                 intervals=opts.intervals)
     else:
         left, right, pred, t_read = done
     disp, sparse_info = sparsify(pred, opts.mask_occluded, opts.confidence_density)

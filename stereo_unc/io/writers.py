@@ -199,12 +199,13 @@ def _map_jobs(o: PairOutputs, files: dict[str, Path]) -> dict[str, Callable[[], 
         jobs["disparity_tiff"] = tiff(o.disparity, "disparity, left view", "px (+inf = no value)")
     if "disparity_npy" in files:
         jobs["disparity_npy"] = lambda: encode_npy(_f32(o.disparity))
+    bound = BOUND_NOTE if (o.sidecar.get("variance_bound") or {}).get("max_px2") is not None else ""
     if o.aleatoric is not None:
         jobs["aleatoric_tiff"] = tiff(o.aleatoric, "aleatoric uncertainty: sum_k p_k beta_k / (alpha_k - 1), per "
-                                      f"pixel{BOUND_NOTE}", UNITS_VAR)
+                                      f"pixel{bound}", UNITS_VAR)
     if o.epistemic is not None:
         jobs["epistemic_tiff"] = tiff(o.epistemic, "epistemic uncertainty: sum_k p_k beta_k / (nu_k (alpha_k - 1)), "
-                                      f"per pixel{BOUND_NOTE}", UNITS_VAR)
+                                      f"per pixel{bound}", UNITS_VAR)
     if o.components is not None:
         comp_map = o.components
         jobs["components_png"] = lambda: encode_png(np.clip(comp_map, 0, 255).astype(np.uint8))

@@ -88,11 +88,14 @@ class LitePredictor:
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,
-                tile_overlap: int | None = None) -> Prediction:
-        """Disparity and uncertainty for one uint8 RGB pair (Predictor.predict; ``keep_params`` is torch-only)."""
+                tile_overlap: int | None = None, intervals: tuple[float, ...] = ()) -> Prediction:
+        """Disparity and uncertainty for one uint8 RGB pair (Predictor.predict; ``keep_params`` and ``intervals``
+        are torch-only)."""
         check_pair(left, right)
         if keep_params:
             raise OptionError("keep_params (the MoG-EL parameters as torch tensors) needs the torch runtime")
+        if intervals:
+            raise OptionError("--interval needs the torch runtime (use --runtime torch or auto)")
         if not (0.05 <= scale <= 1.0):
             raise OptionError(f"--scale must be in [0.05, 1], got {scale}")
         timings: dict[str, float] = {}
