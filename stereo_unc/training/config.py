@@ -16,7 +16,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 DEFAULTS: dict[str, Any] = {
     "model": {"name": "hybrid-sgbm", "config": {}},
     "data": {
-        "source": "synthetic",  # "synthetic" or a dataset name (sceneflow, kitti2015, ...) read from data.root
+        "source": "synthetic",  # "synthetic", "realdev" (real-dev train split) or a dataset name read from data.root
         "root": "",
         "height": 256,
         "width": 512,
@@ -26,6 +26,8 @@ DEFAULTS: dict[str, Any] = {
         "val_size": 24,
         "val_seed": 12345,
         "synth": {},  # SynthConfig overrides
+        "corrupt": [],  # realdev: corruption specs (stereo_unc.evaluation.corrupt) drawn per crop
+        "p_clean": 0.5,  # realdev: share of crops left clean
     },
     "loss": {"lam": 0.05, "w_mog": 1.0, "w_l1": 1.0, "w_prior": 0.5, "pixel_fraction": 0.25,
              "w_robust": 0.0, "robust_scale": 1.5, "w_out_of_view": 0.0,

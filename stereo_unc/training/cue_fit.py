@@ -412,6 +412,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     c.add_argument("--out", required=True)
     c.add_argument("--corrupt", default="", help="also corrupted copies of the training scenes, e.g. dark:3,noise:3")
     c.add_argument("--threads", type=int, default=1)
+    c.add_argument("--source", default=SOURCE, help="the frozen model (weights name or path)")
     f = sub.add_parser("fit", help="train a head on the cached train split, select on val")
     f.add_argument("--cache", required=True)
     f.add_argument("--root", required=True, help="real-dev root (to fill in missing priors)")
@@ -430,10 +431,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     e.add_argument("--cache", required=True)
     e.add_argument("--head", required=True)
     e.add_argument("--out", required=True)
+    e.add_argument("--source", default=SOURCE, help="the frozen model the cache was made with (name or path)")
     a = ap.parse_args(argv)
     if a.cmd == "cache":
         corr = [x for x in a.corrupt.split(",") if x]
-        build_cache(a.root, a.out, corruptions=corr, threads=a.threads)
+        build_cache(a.root, a.out, source=a.source, corruptions=corr, threads=a.threads)
         return
     torch.set_num_threads(getattr(a, "threads", 1) or 1)
     if a.cmd == "fit":
@@ -473,7 +475,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     val = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/val/*.npz"))]
     meta = {"recipe": "stereo_unc.training.cue_fit", "train_scenes": obj["train"], "val_scenes": obj["val"],
             "calibration": cal.to_dict(), "fit": obj["cfg"]}
-    digest = export(SOURCE, head, a.out, cal.scale, meta, alt=cfg.alt)
+    meta["source"] = a.source
+    digest = export(a.source, head, a.out, cal.scale, meta, alt=cfg.alt)
     print(json.dumps({"sha256": digest, "calibration": cal.to_dict(),
                       "val": score(head, val, cfg.K, cfg.alpha_min, cal.scale, cfg.alt)["mean"]}))
 

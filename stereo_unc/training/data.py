@@ -1,4 +1,5 @@
-"""Training samples as tensors: the synthetic renderer (default) or a real data set with random crops."""
+"""Training samples as tensors: the synthetic renderer (default), a real data set with random crops, or the real-dev
+training split under the seeded corruption suite."""
 
 from __future__ import annotations
 
@@ -107,6 +108,67 @@ class RealCrops(Dataset):
         gain = rng.uniform(0.9, 1.1, size=(2, 1, 1, 3))  # asymmetric colour augmentation
         crop["left"] = np.clip(crop["left"] * gain[0], 0, 255).astype(np.uint8)
         crop["right"] = np.clip(crop["right"] * gain[1], 0, 255).astype(np.uint8)
+        nd = None
+        if self.with_sgbm:
+            fin = crop["disp"][np.isfinite(crop["disp"])]
+            nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
+        return to_tensors(crop, nd, self.prior_cfg)
+
+
+class RealDevCrops(Dataset):
+    """Random crops of the real-dev TRAINING split (stereo_unc.training.realdev; the validation scenes are never
+    read), each pair first corrupted by a spec drawn from ``data.corrupt`` with probability 1 - ``data.p_clean``
+    (stereo_unc.evaluation.corrupt, seeded per item, so a scene gets new noise every time it is drawn) and then
+    brought up by the predictor's exposure gain (stereo_unc.inference.exposure), as inference sees it. KITTI and
+    Middlebury are drawn alternately (equal weight); GT inf = unknown."""
+
+    def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
+        from stereo_unc.evaluation.corrupt import parse_corruptions
+        from stereo_unc.training.realdev import split
+
+        d = cfg["data"]
+        train = split(d["root"])["train"]
+        self.kinds = sorted({s.kind for s in train})
+        self.scenes = {k: [s for s in train if s.kind == k] for k in self.kinds}
+        self._pairs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.corrupt = [c for spec in d["corrupt"] for c in parse_corruptions(str(spec))]
+        self.p_clean = float(d["p_clean"])
+        self.h, self.w = int(d["height"]), int(d["width"])
+        self.seed = seed
+        self.with_sgbm = with_sgbm
+        self.slack = tuple(d["sgbm_slack"])
+        self.prior_cfg = prior_config(cfg, with_sgbm)
+
+    def __len__(self) -> int:
+        return 2**62
+
+    def _pair(self, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = f"{s.kind}/{s.name}"
+        if key not in self._pairs:
+            self._pairs[key] = s.load()
+        return self._pairs[key]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        from stereo_unc.inference.exposure import normalise_exposure
+
+        rng = np.random.default_rng(derive_seed(self.seed, int(i), _TRAIN_STREAM))
+        pool = self.scenes[self.kinds[int(i) % len(self.kinds)]]
+        s = pool[int(rng.integers(len(pool)))]
+        left, right, gt = self._pair(s)
+        H, W = gt.shape
+        h, w = min(self.h, H), min(self.w, W)
+        known = np.isfinite(gt)
+        for _ in range(10):  # prefer crops with GT (KITTI's LiDAR covers the lower part)
+            y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+            if known[y0:y0 + h, x0:x0 + w].mean() > 0.05:
+                break
+        if self.corrupt and rng.uniform() >= self.p_clean:
+            c = self.corrupt[int(rng.integers(len(self.corrupt)))]
+            # the whole views, as the suite corrupts them (vignetting is centred on the image, not the crop)
+            left, right = c.apply(left, right, f"train/{s.kind}/{s.name}#{i}")
+        left, right, _ = normalise_exposure(left, right)
+        sl = (slice(y0, y0 + h), slice(x0, x0 + w))
+        crop = {"left": left[sl], "right": right[sl], "disp": np.where(known & (gt > 0), gt, np.inf)[sl]}
         nd = None
         if self.with_sgbm:
             fin = crop["disp"][np.isfinite(crop["disp"])]

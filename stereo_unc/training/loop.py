@@ -27,7 +27,7 @@ from stereo_unc import mogel
 from stereo_unc.models import api
 from stereo_unc.models.registry import create_model, get_entry
 from stereo_unc.training import checkpoint as ck
-from stereo_unc.training.data import RealCrops, StepSampler, SyntheticStream, collate, validation_batches
+from stereo_unc.training.data import RealCrops, RealDevCrops, StepSampler, SyntheticStream, collate, validation_batches
 from stereo_unc.training.losses import compute_losses
 
 LAST = "last.pt"
@@ -196,7 +196,7 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
 
     with_sgbm = _uses_sgbm(name, mcfg)
     seed = int(run["seed"])
-    data_cls = SyntheticStream if cfg["data"]["source"] == "synthetic" else RealCrops
+    data_cls = {"synthetic": SyntheticStream, "realdev": RealDevCrops}.get(cfg["data"]["source"], RealCrops)
     dataset = data_cls(cfg, seed, with_sgbm)
     batch = int(optim["batch"])
     workers = int(cfg["data"]["workers"])

@@ -1,0 +1,69 @@
+"""The real-dev training source (data.source = "realdev"): train split only, seeded corruptions, the loop."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from stereo_unc.training import realdev
+from stereo_unc.training.config import load_config
+from stereo_unc.training.data import RealDevCrops
+from tests.conftest import shared_path
+
+SMALL = ["data.height=64", "data.width=96", "data.workers=0", "data.val_size=0"]
+
+
+def _cfg(root, extra=()):
+    return load_config("hybrid-sgbm-realdev", SMALL + [f"data.root={root}", *extra])
+
+
+def test_realdev_crops_read_only_training_scenes_and_alternate_kinds(monkeypatch):
+    root = shared_path("data", "real-dev")
+    seen: list[tuple[str, str]] = []
+    orig = realdev.Scene.load
+
+    def spy(self):
+        seen.append((self.kind, self.name))
+        return orig(self)
+
+    monkeypatch.setattr(realdev.Scene, "load", spy)
+    ds = RealDevCrops(_cfg(root), seed=3, with_sgbm=False)
+    items = [ds[i] for i in range(24)]
+    val = {(s.kind, s.name) for s in realdev.split(root)["val"]}
+    assert seen and not set(seen) & val
+    assert {k for k, _ in seen} == {"kitti", "middlebury"}
+    for it in items:
+        assert it["left"].shape == (3, 64, 96) and it["disp"].shape == (64, 96)
+        assert torch.isfinite(it["disp"]).any()  # crops with GT are preferred
+
+
+def test_realdev_crops_are_seeded_and_corrupted_on_request():
+    root = shared_path("data", "real-dev")
+    clean = RealDevCrops(_cfg(root, ["data.p_clean=1.0"]), seed=3, with_sgbm=False)
+    noisy = RealDevCrops(_cfg(root, ["data.p_clean=0.0", 'data.corrupt=["noise:5"]']), seed=3, with_sgbm=False)
+    again = RealDevCrops(_cfg(root, ["data.p_clean=0.0", 'data.corrupt=["noise:5"]']), seed=3, with_sgbm=False)
+    a, b, c = clean[4], noisy[4], again[4]
+    assert torch.equal(a["disp"], b["disp"])  # same scene and crop; GT untouched
+    assert torch.equal(b["left"], c["left"])  # reproducible per item
+    assert (a["left"] - b["left"]).abs().mean() > 0.02  # noise:5 changed the views
+    assert not torch.equal(noisy[6]["left"], noisy[4]["left"])
+
+
+def test_realdev_training_runs_a_step_with_the_sgbm_prior(tmp_path):
+    root = shared_path("data", "real-dev")
+    from stereo_unc.training.loop import train
+
+    cfg = _cfg(root, ["optim.batch=1", "run.max_steps=1", "run.threads=1", "model.config.K=3",
+                      "model.config.width=8", "model.config.levels=3", "init.freeze=[]"])
+    train(cfg, tmp_path / "r", log=lambda m: None)
+    state = torch.load(tmp_path / "r" / "last.pt", weights_only=True)
+    assert int(state["step"]) == 1
+    assert all(np.isfinite(v.numpy()).all() for v in state["state_dict"].values() if v.is_floating_point())
+
+
+def test_unknown_realdev_root_is_a_clear_error(tmp_path):
+    from stereo_unc.errors import DatasetError
+
+    with pytest.raises(DatasetError, match="real-dev root"):
+        RealDevCrops(_cfg(tmp_path), seed=0, with_sgbm=False)
