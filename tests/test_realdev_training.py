@@ -67,3 +67,14 @@ def test_unknown_realdev_root_is_a_clear_error(tmp_path):
 
     with pytest.raises(DatasetError, match="real-dev root"):
         RealDevCrops(_cfg(tmp_path), seed=0, with_sgbm=False)
+
+
+def test_real_crops_of_a_dataset_carry_the_sgbm_prior():
+    from stereo_unc.training.data import RealCrops
+
+    root = shared_path("data", "real", "kitti2015")
+    cfg = load_config("hybrid-sgbm", SMALL + ["data.source=kitti2015", f"data.root={root}"])
+    ds = RealCrops(cfg, seed=1, with_sgbm=True)
+    a, b = ds[2], ds[2]
+    assert a["left"].shape == (3, 64, 96) and a["prior_disp"].shape[-2:] == (64, 96)
+    assert torch.equal(a["left"], b["left"]) and torch.equal(a["prior_disp"], b["prior_disp"])

@@ -49,6 +49,17 @@ def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None,
     return out
 
 
+def crop_tensors(crop: dict[str, np.ndarray], rng: np.random.Generator, slack: tuple[float, float] | None,
+                 prior_cfg: Any) -> dict[str, torch.Tensor]:
+    """A real crop as tensors; with ``slack`` also the SGBM prior at a range of ceil16(max GT x U(slack))
+    (64 px when the crop has no GT)."""
+    nd = None
+    if slack is not None:
+        fin = crop["disp"][np.isfinite(crop["disp"])]
+        nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*slack))
+    return to_tensors(crop, nd, prior_cfg)
+
+
 class SyntheticStream(Dataset):
     """Item ``i`` is the synthetic pair with seed ``derive_seed(seed, i)``: any index, any order, reproducible."""
 
@@ -108,11 +119,7 @@ class RealCrops(Dataset):
         gain = rng.uniform(0.9, 1.1, size=(2, 1, 1, 3))  # asymmetric colour augmentation
         crop["left"] = np.clip(crop["left"] * gain[0], 0, 255).astype(np.uint8)
         crop["right"] = np.clip(crop["right"] * gain[1], 0, 255).astype(np.uint8)
-        nd = None
-        if self.with_sgbm:
-            fin = crop["disp"][np.isfinite(crop["disp"])]
-            nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
-        return to_tensors(crop, nd, self.prior_cfg)
+        return crop_tensors(crop, rng, self.slack if self.with_sgbm else None, self.prior_cfg)
 
 
 class RealDevCrops(Dataset):
@@ -169,11 +176,7 @@ class RealDevCrops(Dataset):
         left, right, _ = normalise_exposure(left, right)
         sl = (slice(y0, y0 + h), slice(x0, x0 + w))
         crop = {"left": left[sl], "right": right[sl], "disp": np.where(known & (gt > 0), gt, np.inf)[sl]}
-        nd = None
-        if self.with_sgbm:
-            fin = crop["disp"][np.isfinite(crop["disp"])]
-            nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
-        return to_tensors(crop, nd, self.prior_cfg)
+        return crop_tensors(crop, rng, self.slack if self.with_sgbm else None, self.prior_cfg)
 
 
 class StepSampler(Sampler[int]):
