@@ -24,6 +24,7 @@ import torch
 from stereo_unc import mogel
 from stereo_unc.models.cues import CueHead
 from stereo_unc.models.hybrid import blend_disparity, kept_prior_fill
+from stereo_unc.training.data import crop_origin
 
 #: index of SGBM's validity among the cue channels (stereo_unc.models.cues.cue_features)
 CUE_VALID = 4
@@ -115,12 +116,7 @@ def _crop(s: CachedScene, rng: np.random.Generator, ch: int, cw: int, alt: str =
     """A random crop (cues, gamma, GT, d0) of a cached scene, preferring crops with GT."""
     _, h, w = s.cues.shape
     ch, cw = min(ch, h), min(cw, w)
-    known = np.isfinite(s.gt)
-    for _ in range(10):  # prefer crops with GT (KITTI's LiDAR covers the lower part)
-        y = int(rng.integers(0, h - ch + 1))
-        x = int(rng.integers(0, w - cw + 1))
-        if known[y : y + ch, x : x + cw].mean() > 0.05:
-            break
+    y, x = crop_origin(np.isfinite(s.gt), ch, cw, rng)
     sl = (slice(y, y + ch), slice(x, x + cw))
     return s.cues[(slice(None), *sl)], s.gamma[sl], s.gt[sl], alt_of(s, alt)[sl]
 

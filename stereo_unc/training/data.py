@@ -49,24 +49,23 @@ def to_tensors(sample: dict[str, np.ndarray], sgbm_max_disp: int | None,
     return out
 
 
-def crop_tensors(crop: dict[str, np.ndarray], rng: np.random.Generator, slack: tuple[float, float] | None,
-                 prior_cfg: Any) -> dict[str, torch.Tensor]:
-    """A real crop as tensors; with ``slack`` also the SGBM prior at a range of ceil16(max GT x U(slack))
-    (64 px when the crop has no GT)."""
-    nd = None
-    if slack is not None:
-        fin = crop["disp"][np.isfinite(crop["disp"])]
-        nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*slack))
-    return to_tensors(crop, nd, prior_cfg)
+def crop_origin(known: np.ndarray, h: int, w: int, rng: np.random.Generator, tries: int = 10) -> tuple[int, int]:
+    """Top-left corner of a random h x w crop, preferring crops where more than 5 % of ``known`` (GT) is set:
+    up to ``tries`` draws of (y, x), the last one kept (KITTI's LiDAR covers only the lower part)."""
+    H, W = known.shape
+    for _ in range(tries):
+        y, x = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
+        if known[y:y + h, x:x + w].mean() > 0.05:
+            break
+    return y, x
 
 
-class SyntheticStream(Dataset):
-    """Item ``i`` is the synthetic pair with seed ``derive_seed(seed, i)``: any index, any order, reproducible."""
+class _Source(Dataset):
+    """What every training source shares: the sample size, the item seed and the SGBM prior's settings."""
 
     def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
         d = cfg["data"]
-        synth = {"height": d["height"], "width": d["width"], "max_disp": float(d["max_disp"]), **d["synth"]}
-        self.synth = SynthConfig.from_dict(synth)
+        self.h, self.w = int(d["height"]), int(d["width"])
         self.seed = seed
         self.with_sgbm = with_sgbm
         self.slack = tuple(d["sgbm_slack"])
@@ -74,6 +73,16 @@ class SyntheticStream(Dataset):
 
     def __len__(self) -> int:  # effectively infinite; the sampler decides what is drawn
         return 2**62
+
+
+class SyntheticStream(_Source):
+    """Item ``i`` is the synthetic pair with seed ``derive_seed(seed, i)``: any index, any order, reproducible."""
+
+    def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
+        super().__init__(cfg, seed, with_sgbm)
+        d = cfg["data"]
+        synth = {"height": d["height"], "width": d["width"], "max_disp": float(d["max_disp"]), **d["synth"]}
+        self.synth = SynthConfig.from_dict(synth)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         s = derive_seed(self.seed, int(i), _TRAIN_STREAM)
@@ -86,7 +95,19 @@ class SyntheticStream(Dataset):
         return to_tensors(sample, nd, self.prior_cfg)
 
 
-class RealCrops(Dataset):
+class _Crops(_Source):
+    """Real crops: the crop's SGBM prior range comes from its GT."""
+
+    def _tensors(self, crop: dict[str, np.ndarray], rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        """A crop as tensors; with the SGBM prior at a range of ceil16(max GT x U(slack)) (64 px without GT)."""
+        nd = None
+        if self.with_sgbm:
+            fin = crop["disp"][np.isfinite(crop["disp"])]
+            nd = sgbm_range(float(fin.max()) if fin.size else 64.0, rng.uniform(*self.slack))
+        return to_tensors(crop, nd, self.prior_cfg)
+
+
+class RealCrops(_Crops):
     """Random crops of a real data set (for users who have one): item ``i`` picks a pair and a crop by seed."""
 
     def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
@@ -98,14 +119,7 @@ class RealCrops(Dataset):
             from stereo_unc.errors import DatasetError
 
             raise DatasetError(f"no training pairs with ground truth under {d['root']}")
-        self.h, self.w = int(d["height"]), int(d["width"])
-        self.seed = seed
-        self.with_sgbm = with_sgbm
-        self.slack = tuple(d["sgbm_slack"])
-        self.prior_cfg = prior_config(cfg, with_sgbm)
-
-    def __len__(self) -> int:
-        return 2**62
+        super().__init__(cfg, seed, with_sgbm)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         rng = np.random.default_rng(derive_seed(self.seed, int(i), _TRAIN_STREAM))
@@ -119,10 +133,10 @@ class RealCrops(Dataset):
         gain = rng.uniform(0.9, 1.1, size=(2, 1, 1, 3))  # asymmetric colour augmentation
         crop["left"] = np.clip(crop["left"] * gain[0], 0, 255).astype(np.uint8)
         crop["right"] = np.clip(crop["right"] * gain[1], 0, 255).astype(np.uint8)
-        return crop_tensors(crop, rng, self.slack if self.with_sgbm else None, self.prior_cfg)
+        return self._tensors(crop, rng)
 
 
-class RealDevCrops(Dataset):
+class RealDevCrops(_Crops):
     """Random crops of the real-dev TRAINING split (stereo_unc.training.realdev; the validation scenes are never
     read), each pair first corrupted by a spec drawn from ``data.corrupt`` with probability 1 - ``data.p_clean``
     (stereo_unc.evaluation.corrupt, seeded per item, so a scene gets new noise every time it is drawn) and then
@@ -140,14 +154,7 @@ class RealDevCrops(Dataset):
         self._pairs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self.corrupt = [c for spec in d["corrupt"] for c in parse_corruptions(str(spec))]
         self.p_clean = float(d["p_clean"])
-        self.h, self.w = int(d["height"]), int(d["width"])
-        self.seed = seed
-        self.with_sgbm = with_sgbm
-        self.slack = tuple(d["sgbm_slack"])
-        self.prior_cfg = prior_config(cfg, with_sgbm)
-
-    def __len__(self) -> int:
-        return 2**62
+        super().__init__(cfg, seed, with_sgbm)
 
     def _pair(self, s: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         key = f"{s.kind}/{s.name}"
@@ -165,10 +172,7 @@ class RealDevCrops(Dataset):
         H, W = gt.shape
         h, w = min(self.h, H), min(self.w, W)
         known = np.isfinite(gt)
-        for _ in range(10):  # prefer crops with GT (KITTI's LiDAR covers the lower part)
-            y0, x0 = int(rng.integers(0, H - h + 1)), int(rng.integers(0, W - w + 1))
-            if known[y0:y0 + h, x0:x0 + w].mean() > 0.05:
-                break
+        y0, x0 = crop_origin(known, h, w, rng)
         if self.corrupt and rng.uniform() >= self.p_clean:
             c = self.corrupt[int(rng.integers(len(self.corrupt)))]
             # the whole views, as the suite corrupts them (vignetting is centred on the image, not the crop)
@@ -176,7 +180,7 @@ class RealDevCrops(Dataset):
         left, right, _ = normalise_exposure(left, right)
         sl = (slice(y0, y0 + h), slice(x0, x0 + w))
         crop = {"left": left[sl], "right": right[sl], "disp": np.where(known & (gt > 0), gt, np.inf)[sl]}
-        return crop_tensors(crop, rng, self.slack if self.with_sgbm else None, self.prior_cfg)
+        return self._tensors(crop, rng)
 
 
 class StepSampler(Sampler[int]):
