@@ -391,3 +391,36 @@ def test_a_blend_that_falls_back_gives_the_comparator_exactly(small_pair, alt):
         np.testing.assert_allclose(got.disparity, ref, rtol=0, atol=1e-5)
     else:
         assert np.abs(got.disparity - ref).max() > 0.5
+
+
+def test_calibration_from_a_cache_sees_what_the_predictor_gives(tmp_path, small_pair):
+    """real_calibration --cache: the cue head on cached clean train scenes gives the predictor's own uncalibrated
+    parameters (the cache keeps the cues in float16), and corrupted copies ("@" in the name) are left out."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.cue_fit import SOURCE, cache_scene, cue_model, export, save_cached
+    from stereo_unc.training.real_calibration import collect_cached
+    from stereo_unc.weights import LoadedWeights, load_weights
+
+    left, right, gt = small_pair
+    gt = np.where(np.arange(gt.shape[1])[None] % 7 == 0, np.inf, gt).astype(np.float32)
+    torch.manual_seed(0)
+    src = load_weights(SOURCE).model
+    w = str(tmp_path / "cue.pt")
+    export(SOURCE, CueHead(N_BASE_CUES + 2 * src.cfg.radius + 2, src.cfg.K, 8, blend=True), w, 1.0, {})
+    cacher = Predictor(loaded=LoadedWeights(cue_model(SOURCE)[0], "cue-cache", "", SOURCE))  # as build_cache
+    save_cached(cache_scene(cacher, left, right, gt, 32, "kitti", "toy"), tmp_path / "train" / "kitti-toy.npz")
+    save_cached(cache_scene(cacher, left, right, gt, 32, "kitti", "toy@noise-3"),
+                tmp_path / "train" / "kitti-toy@noise-3.npz")
+    pr = Predictor(w)
+    pr.calibration_scale, pr.calibration_power, pr.calibration_tail = 1.0, 0.0, 1.0
+    params, y, kinds, names = collect_cached(w, tmp_path, per_scene=400)
+    assert names == ["kitti/toy"] and len(y) == 400 and set(kinds) == {"kitti"}
+    params, y, _, _ = collect_cached(w, tmp_path, per_scene=10**6)  # every GT pixel, in raster order
+    ref = pr.predict(left, right, max_disp=32, keep_params=True).params
+    assert ref is not None
+    ok = np.flatnonzero(np.isfinite(gt).ravel())
+    np.testing.assert_array_equal(y.numpy(), gt.ravel()[ok])
+    for f in ("gamma", "p", "nu", "alpha", "beta"):
+        full = getattr(ref, f).reshape(-1, getattr(ref, f).shape[-1])[ok]
+        err = (getattr(params, f) - full).abs() / (full.abs() + 1e-2)
+        assert float(err.median()) < 2e-3 and float(err.max()) < 0.1, (f, float(err.median()), float(err.max()))

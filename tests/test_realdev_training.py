@@ -78,3 +78,35 @@ def test_real_crops_of_a_dataset_carry_the_sgbm_prior():
     a, b = ds[2], ds[2]
     assert a["left"].shape == (3, 64, 96) and a["prior_disp"].shape[-2:] == (64, 96)
     assert torch.equal(a["left"], b["left"]) and torch.equal(a["prior_disp"], b["prior_disp"])
+
+
+def test_cross_fitting_folds_split_each_kind_and_the_held_out_fold_is_never_read(monkeypatch):
+    root = shared_path("data", "real-dev")
+    train = realdev.split(root)["train"]
+    fold = realdev.fold_of(train, 2)
+    assert set(fold) == {f"{s.kind}/{s.name}" for s in train}
+    for kind in ("kitti", "middlebury"):
+        n = [sum(1 for k, v in fold.items() if k.startswith(kind) and v == f) for f in (0, 1)]
+        assert abs(n[0] - n[1]) <= 1 and min(n) > 0
+    seen: list[str] = []
+    orig = realdev.Scene.load
+
+    def spy(self):
+        seen.append(f"{self.kind}/{self.name}")
+        return orig(self)
+
+    monkeypatch.setattr(realdev.Scene, "load", spy)
+    ds = RealDevCrops(_cfg(root, ["data.folds=2", "data.holdout_fold=1"]), seed=3, with_sgbm=False)
+    for i in range(40):
+        ds[i]
+    assert seen and all(fold[k] == 0 for k in seen)
+    with pytest.raises(ValueError, match="folds"):
+        realdev.fold_of(train, 0)
+
+
+def test_a_held_out_fold_outside_the_folds_is_a_clear_error():
+    from stereo_unc.errors import OptionError
+
+    root = shared_path("data", "real-dev")
+    with pytest.raises(OptionError, match="holdout_fold"):
+        RealDevCrops(_cfg(root, ["data.folds=2", "data.holdout_fold=2"]), seed=0, with_sgbm=False)

@@ -28,6 +28,8 @@ DEFAULTS: dict[str, Any] = {
         "synth": {},  # SynthConfig overrides
         "corrupt": [],  # realdev: corruption specs (stereo_unc.evaluation.corrupt) drawn per crop
         "p_clean": 0.5,  # realdev: share of crops left clean
+        "folds": 1,  # realdev: cross-fitting folds of the train split (stereo_unc.training.realdev.fold_of)
+        "holdout_fold": -1,  # realdev: leave this fold out (-1: train on every training scene)
     },
     "loss": {"lam": 0.05, "w_mog": 1.0, "w_l1": 1.0, "w_prior": 0.5, "pixel_fraction": 0.25,
              "w_robust": 0.0, "robust_scale": 1.5, "w_out_of_view": 0.0,

@@ -313,11 +313,14 @@ def load_cached(path: str | Path) -> CachedScene:
 
 def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
                 corruptions: Sequence[str] = (), threads: int | None = None,
-                log: Callable[[str], None] = print) -> list[Path]:
+                log: Callable[[str], None] = print, folds: int = 1, fold: int = -1) -> list[Path]:
     """Cache every real-dev scene (train and val; ``corruptions``: also corrupted copies of the training
-    scenes, specs of stereo_unc.evaluation.corrupt) under ``out_dir``; existing files are kept (resumable)."""
+    scenes, specs of stereo_unc.evaluation.corrupt) under ``out_dir``; existing files are kept (resumable).
+    With ``fold = k >= 0``: only the training scenes of cross-fitting fold k (stereo_unc.training.realdev.fold_of)
+    and their corrupted copies, no validation scene - the out-of-fold part of a cache whose ``source`` was trained
+    with ``data.holdout_fold = k``."""
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training.realdev import split
+    from stereo_unc.training.realdev import fold_of, split
     from stereo_unc.weights import LoadedWeights
 
     if threads:
@@ -325,6 +328,11 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     model, _ = cue_model(source)
     pr = Predictor(loaded=LoadedWeights(model, "cue-cache", "", source))
     parts = split(root)
+    if fold >= 0:
+        if not 0 <= fold < folds:
+            raise ValueError(f"fold {fold} needs 0 <= fold < folds = {folds}")
+        of = fold_of(parts["train"], folds)
+        parts = {"train": [s for s in parts["train"] if of[f"{s.kind}/{s.name}"] == fold], "val": []}
     jobs: list[tuple[str, Any, str | None]] = [(sub, s, None) for sub in ("train", "val") for s in parts[sub]]
     jobs += [("train", s, c) for c in corruptions for s in parts["train"]]
     paths = []
@@ -343,6 +351,8 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
         md = 192 if sc.kind == "kitti" else None
         c = cache_scene(pr, left, right, gt, md, sc.kind, sc.name + tag)
         c.meta["corrupt"] = corr
+        if fold >= 0:
+            c.meta["fold"] = [fold, folds]
         save_cached(c, path)
         log(f"cached {path} in {time.perf_counter() - t:.1f} s")
     return paths
@@ -409,6 +419,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     c.add_argument("--corrupt", default="", help="also corrupted copies of the training scenes, e.g. dark:3,noise:3")
     c.add_argument("--threads", type=int, default=1)
     c.add_argument("--source", default=SOURCE, help="the frozen model (weights name or path)")
+    c.add_argument("--folds", type=int, default=1, help="cross-fitting folds of the train split")
+    c.add_argument("--fold", type=int, default=-1,
+                   help="only this fold's train scenes (out of fold for a source trained without it)")
     f = sub.add_parser("fit", help="train a head on the cached train split, select on val")
     f.add_argument("--cache", required=True)
     f.add_argument("--root", required=True, help="real-dev root (to fill in missing priors)")
@@ -431,7 +444,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if a.cmd == "cache":
         corr = [x for x in a.corrupt.split(",") if x]
-        build_cache(a.root, a.out, source=a.source, corruptions=corr, threads=a.threads)
+        build_cache(a.root, a.out, source=a.source, corruptions=corr, threads=a.threads, folds=a.folds, fold=a.fold)
         return
     torch.set_num_threads(getattr(a, "threads", 1) or 1)
     if a.cmd == "fit":

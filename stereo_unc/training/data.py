@@ -141,14 +141,23 @@ class RealDevCrops(_Crops):
     read), each pair first corrupted by a spec drawn from ``data.corrupt`` with probability 1 - ``data.p_clean``
     (stereo_unc.evaluation.corrupt, seeded per item, so a scene gets new noise every time it is drawn) and then
     brought up by the predictor's exposure gain (stereo_unc.inference.exposure), as inference sees it. KITTI and
-    Middlebury are drawn alternately (equal weight); GT inf = unknown."""
+    Middlebury are drawn alternately (equal weight); GT inf = unknown. With ``data.holdout_fold = k`` the scenes of
+    cross-fitting fold k (``data.folds``, stereo_unc.training.realdev.fold_of) are left out too."""
 
     def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
+        from stereo_unc.errors import OptionError
         from stereo_unc.evaluation.corrupt import parse_corruptions
-        from stereo_unc.training.realdev import split
+        from stereo_unc.training.realdev import fold_of, split
 
         d = cfg["data"]
         train = split(d["root"])["train"]
+        hold = int(d.get("holdout_fold", -1))
+        if hold >= 0:
+            folds = int(d.get("folds", 1))
+            if not 0 <= hold < folds:
+                raise OptionError(f"data.holdout_fold = {hold} needs 0 <= it < data.folds = {folds}")
+            fold = fold_of(train, folds)
+            train = [s for s in train if fold[f"{s.kind}/{s.name}"] != hold]
         self.kinds = sorted({s.kind for s in train})
         self.scenes = {k: [s for s in train if s.kind == k] for k in self.kinds}
         self._pairs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}

@@ -12,6 +12,9 @@ docs/realdev_split.md; validation scenes are never read here).
         --out weights.pt [--per-scene 10000] [--overwrite]
 
 writes the same weights with ``calibration_scale`` / ``calibration_power`` set and prints the fit as JSON.
+With ``--cache DIR`` (weights with a cue head, a stereo_unc.training.cue_fit cache) the parameters come from the
+cached clean train scenes instead of new predictions: for a source fine-tuned on the train split, an out-of-fold
+cache (``cue_fit cache --fold``) gives the errors of scenes the source did not see.
 """
 
 from __future__ import annotations
@@ -58,6 +61,37 @@ def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int =
     return flat, torch.cat(ys), np.array(kinds), names
 
 
+def collect_cached(weights: str, cache: str | Path, per_scene: int = 10_000,
+                   seed: int = 0) -> tuple[mogel.MoGParams, torch.Tensor, np.ndarray, list[str]]:
+    """As :func:`collect`, from the clean train scenes of a cue_fit cache through the cue head of ``weights``."""
+    from stereo_unc.training.cue_fit import load_cached, predict_head
+    from stereo_unc.weights import load_weights
+
+    model = load_weights(weights).model
+    if getattr(model, "cue", None) is None:
+        raise SystemExit(f"error: --cache needs weights with a cue head; {weights} has none")
+    cfg = model.cfg
+    alt = str(getattr(cfg, "cue_alt", "kept"))
+    rng = np.random.default_rng(seed)
+    parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
+    ys, kinds, names = [], [], []
+    paths = sorted(p for p in Path(cache, "train").glob("*.npz") if "@" not in p.name)
+    if not paths:
+        raise SystemExit(f"error: no clean train scenes under {Path(cache, 'train')}")
+    for path in paths:
+        s = load_cached(path)
+        p, _ = predict_head(model.cue, s, int(cfg.K), float(cfg.alpha_min), alt=alt)
+        ok = np.flatnonzero(np.isfinite(s.gt).ravel())
+        pick = torch.from_numpy(np.sort(rng.choice(ok, size=min(per_scene, ok.size), replace=False)))
+        for f in FIELDS:
+            t = getattr(p, f)
+            parts[f].append(t.reshape(-1, t.shape[-1])[pick])
+        ys.append(torch.from_numpy(s.gt.ravel()[pick.numpy()]).float())
+        kinds += [s.kind] * len(pick)
+        names.append(f"{s.kind}/{s.name}")
+    return mogel.MoGParams(**{f: torch.cat(parts[f]) for f in FIELDS}), torch.cat(ys), np.array(kinds), names
+
+
 def tail_grid(alpha_min: float, step: float = 0.1) -> tuple[float, ...]:
     """The tail factors the fit may choose (stereo_unc.mogel.rescale): from the smallest multiple of ``step`` that
     keeps a component at the alpha floor at >= 2.4 degrees of freedom (``t >= 1.2 / alpha_min``: its variance at
@@ -101,14 +135,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--overwrite", action="store_true")
     ap.add_argument("--no-tail", action="store_true", help="fit scale and power only (tail factor 1)")
+    ap.add_argument("--cache", default=None, help="a cue_fit cache: its clean train scenes through the cue head")
     a = ap.parse_args(argv)
     if Path(a.out).exists() and not a.overwrite:
         raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
-    params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
+    if a.cache:
+        params, y, kinds, names = collect_cached(a.weights, a.cache, a.per_scene)
+    else:
+        params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
     tails = (1.0,) if a.no_tail else tail_grid(_alpha_min(a.weights))
     cal = fit_scale_power(params, y, kinds, tails=tails)
     meta = {**cal.to_dict(), "tails_searched": list(tails), "scenes": names, "split": "docs/realdev_split.md (train)",
-            "per_scene": a.per_scene}
+            "per_scene": a.per_scene, **({"cache": str(a.cache)} if a.cache else {})}
     digest = export(a.weights, a.out, cal.scale, cal.power, meta, overwrite=a.overwrite, tail=cal.tail)
     print(json.dumps({"sha256": digest, **meta}, indent=2))
 

@@ -64,3 +64,16 @@ def split(root: str | Path) -> dict[str, list[Scene]]:
         for i, s in enumerate(x for x in all_ if x.kind == kind):
             res["val" if i % every == at else "train"].append(s)
     return res
+
+
+def fold_of(train: list[Scene], folds: int) -> dict[str, int]:
+    """Cross-fitting folds of the training scenes: within each kind, in the split's order, scene i is in fold
+    ``i % folds`` (``{"kind/name": fold}``). A model fitted without fold k gives out-of-fold predictions on it."""
+    if folds < 1:
+        raise ValueError(f"folds must be >= 1, got {folds}")
+    out: dict[str, int] = {}
+    for kind in sorted({s.kind for s in train}):
+        for i, s in enumerate(x for x in train if x.kind == kind):
+            out[f"{s.kind}/{s.name}"] = i % folds
+    return out
+
