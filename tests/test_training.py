@@ -185,3 +185,21 @@ def test_sigterm_to_torchrun_stops_every_rank_at_one_step(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["interrupted"] == "SIGTERM" and summary["ranks_identical"] is True, err[-2000:]
     assert _state(run)["step"] == summary["step"] == _last_logged_step(run) >= 3
+
+
+def test_a_crop_too_narrow_for_the_sgbm_range_is_a_clear_error():
+    """OpenCV fails with an out-of-memory error when SGBM's range reaches the image width: refused up front."""
+    import numpy as np
+
+    from stereo_unc.errors import InvalidInputError, OptionError
+    from stereo_unc.inference.sgbm import sgbm_raw
+    from stereo_unc.training.data import SyntheticStream
+
+    cfg = load_config("hybrid-sgbm", ["data.height=64", "data.width=96", "data.workers=0", "data.val_size=0"])
+    with pytest.raises(OptionError, match="data.width = 96 is too narrow"):
+        SyntheticStream(cfg, 0, with_sgbm=True)
+    SyntheticStream(cfg, 0, with_sgbm=False)  # no prior, no limit
+    im = np.random.default_rng(0).integers(0, 256, (32, 96, 3), dtype=np.uint8)
+    assert np.isnan(sgbm_raw(im, im, 80)).any()
+    with pytest.raises(InvalidInputError, match=r"range \(96 px\) must be below the image width \(96 px\)"):
+        sgbm_raw(im, im, 96)

@@ -98,7 +98,12 @@ def model_prior(left: np.ndarray, right: np.ndarray, max_disp: int, sgbm_pad: bo
 
 
 def sgbm_raw(left: np.ndarray, right: np.ndarray, nd: int) -> np.ndarray:
-    """OpenCV's disparity with ``nd`` levels, invalid (and zero) pixels as NaN, float32."""
+    """OpenCV's disparity with ``nd`` levels, invalid (and zero) pixels as NaN, float32. OpenCV needs ``nd`` below
+    the image width (a wider range fails inside it with an out-of-memory error): that is a one-line error here."""
+    if nd >= left.shape[1]:
+        from stereo_unc.errors import InvalidInputError
+
+        raise InvalidInputError(f"SGBM's disparity range ({nd} px) must be below the image width ({left.shape[1]} px)")
     bs = BLOCK_SIZE
     matcher = cv2.StereoSGBM_create(
         minDisparity=0,

@@ -83,6 +83,12 @@ class SyntheticStream(_Source):
         d = cfg["data"]
         synth = {"height": d["height"], "width": d["width"], "max_disp": float(d["max_disp"]), **d["synth"]}
         self.synth = SynthConfig.from_dict(synth)
+        top = sgbm_range(float(d["max_disp"]), float(max(self.slack)))
+        if with_sgbm and not getattr(self.prior_cfg, "sgbm_pad", False) and top >= self.w:
+            from stereo_unc.errors import OptionError
+
+            raise OptionError(f"data.width = {self.w} is too narrow for the SGBM prior: its range reaches {top} px "
+                              f"(data.max_disp x max(data.sgbm_slack)) and must stay below the width")
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         s = derive_seed(self.seed, int(i), _TRAIN_STREAM)
