@@ -64,6 +64,48 @@ class _PIT:
         return (self.p * stdtr(self.df, self.z / s)).sum(-1)
 
 
+def half_widths(params: mogel.MoGParams, levels: tuple[float, ...], tail: float = 1.0,
+                iters: int = 32) -> np.ndarray:
+    """Per target, the half-width ``H(q)`` of the central interval at each level of its mixture at unit
+    calibration (``[n, len(levels)]``, float64): the root of ``sum_k p_k (2 T_{t df_k}(H / sigma_k) - 1) = q``
+    (``sigma_k`` the component scales, ``t`` the tail factor), found by bisection in log space between the
+    smallest and largest component half-widths (a mixture's quantile lies between its components')."""
+    from scipy.special import stdtr, stdtrit
+
+    with torch.no_grad():
+        k = params.K
+        sig = params.scale().reshape(-1, k).double().numpy()
+        df = params.df().reshape(-1, k).double().numpy() * tail
+        p = params.p.reshape(-1, k).double().numpy()
+    out = np.empty((sig.shape[0], len(levels)))
+    for j, q in enumerate(levels):
+        comp = sig * stdtrit(df, 0.5 + q / 2.0)
+        lo = np.log(comp.min(-1) * (1 - 1e-9))
+        hi = np.log(comp.max(-1) * (1 + 1e-9))
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            inside = (p * (2.0 * stdtr(df, np.exp(mid)[:, None] / sig) - 1.0)).sum(-1) >= q
+            hi, lo = np.where(inside, mid, hi), np.where(inside, lo, mid)
+        out[:, j] = np.exp(0.5 * (lo + hi))
+    return out
+
+
+class _Critical:
+    """Coverage of every group at every level for any scale, from each target's critical scale: with the factor
+    ``s V^power`` a target lies inside the level-q interval iff ``s >= |y - gamma| / (V^power H(q))``
+    (:func:`half_widths`), so coverage(s) is a sorted lookup. The same decisions as :class:`_PIT` without
+    evaluating the mixture CDF per scale."""
+
+    def __init__(self, r: np.ndarray, v: np.ndarray, h: np.ndarray, power: float,
+                 masks: dict[str, np.ndarray], levels: tuple[float, ...]) -> None:
+        crit = r[:, None] / (h * (v[:, None] ** power if power != 0.0 else 1.0))
+        self.sorted = {g: {q: np.sort(crit[m, j]) for j, q in enumerate(levels)} for g, m in masks.items()}
+
+    def __call__(self, s: float) -> dict[str, dict[float, float]]:
+        return {g: {q: float(np.searchsorted(c, s, side="right")) / max(len(c), 1) for q, c in cq.items()}
+                for g, cq in self.sorted.items()}
+
+
 def coverage_from_pit(u: np.ndarray, level: float) -> float:
     """Fraction of targets inside the central interval at ``level``, from their PIT values ``u``."""
     return float(np.mean(np.abs(np.asarray(u) - 0.5) <= level / 2.0))
@@ -165,16 +207,20 @@ def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray
     a_min = float(params.alpha.min())
     if any(not (t > 0 and t * a_min > 1.0) for t in tails):
         raise OptionError(f"calibration tails must keep t * alpha > 1 (smallest alpha {a_min:.4g}), got {tails}")
+    with torch.no_grad():
+        r = (y.double() - params.gamma.reshape(-1).double()).abs().numpy()
+        v = mogel.total_variance(params).reshape(-1).double().numpy()
     best: tuple[tuple[float, float], float, float, float] | None = None
     search: dict[float, float] = {}
     search_tail: dict[tuple[float, float], float] = {}
     for tail in tails:
+        h = half_widths(params, levels, tail)
         for power in powers:
-            pit = _PIT(params, y, power, tail)
-            s0 = float(min(grid, key=lambda s: err(cov(pit, float(s)))))
+            crit = _Critical(r, v, h, power, masks, levels)
+            s0 = float(min(grid, key=lambda s: err(crit(float(s)))))
             fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
-            s1 = float(min(fine, key=lambda s: err(cov(pit, float(s)))))
-            e = err(cov(pit, s1))
+            s1 = float(min(fine, key=lambda s: err(crit(float(s)))))
+            e = err(crit(s1))
             search[float(power)] = min(e[0], search.get(float(power), np.inf))
             search_tail[(float(tail), float(power))] = e[0]
             if best is None or e < best[0]:

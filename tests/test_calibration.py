@@ -145,3 +145,27 @@ def test_fit_scale_power_finds_heavier_tails() -> None:
     assert cal.to_dict()["worst_error_by_tail_power"]["0.5/0"] < cal.to_dict()["worst_error_by_tail_power"]["1/0"]
     with pytest.raises(OptionError):
         fit_scale_power(params, y, groups, powers=(0.0,), tails=(0.3,))
+
+
+def test_critical_scales_give_the_coverage_of_the_mixture_cdf() -> None:
+    """fit_scale_power's fast path: each target's critical scale |y - gamma| / (V^power H(q)) decides the same
+    inside / outside as the mixture CDF itself (calibration._PIT) at every scale, power and tail tried."""
+    from stereo_unc.calibration import LEVELS, _Critical, _PIT, coverage_from_pit, half_widths
+
+    p = _params(3000, K=4, seed=3)
+    y = _sample(p, 4) * 1.7 + 0.05
+    groups = np.array(["a", "b", "c"] * 1000)
+    masks = {g: groups == g for g in ("a", "b", "c")}
+    r = (y - p.gamma[:, 0]).abs().numpy()
+    v = mogel.total_variance(p).reshape(-1).numpy()
+    for tail in (1.0, 0.7):
+        h = half_widths(p, LEVELS, tail)
+        for power in (0.0, 0.3):
+            crit, pit = _Critical(r, v, h, power, masks, LEVELS), _PIT(p, y, power, tail)
+            for s in (0.4, 1.0, 1.7, 3.1):
+                u = pit(s)
+                fast = crit(s)
+                for g, m in masks.items():
+                    for q in LEVELS:
+                        # equal up to targets within the bisection's tolerance of the interval's edge
+                        assert abs(fast[g][q] - coverage_from_pit(u[m], q)) <= 1.0 / m.sum() + 1e-12, (tail, power, s)

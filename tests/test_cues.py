@@ -424,3 +424,23 @@ def test_calibration_from_a_cache_sees_what_the_predictor_gives(tmp_path, small_
         full = getattr(ref, f).reshape(-1, getattr(ref, f).shape[-1])[ok]
         err = (getattr(params, f) - full).abs() / (full.abs() + 1e-2)
         assert float(err.median()) < 2e-3 and float(err.max()) < 0.1, (f, float(err.median()), float(err.max()))
+
+
+def test_real_calibration_collects_the_raw_distribution_of_calibrated_weights(monkeypatch, small_pair):
+    """The default carries a scale, power and tail; collect() must see the network's own distribution (alpha at
+    or above alpha_min = 2, not tail x 2), or refitting the default's recipe refuses every tail."""
+    from stereo_unc.training import realdev
+    from stereo_unc.training.real_calibration import collect
+
+    left, right, gt = small_pair
+
+    class Fake:
+        kind, name = "kitti", "toy"
+
+        def load(self):
+            return left, right, gt.astype(np.float32)
+
+    monkeypatch.setattr(realdev, "split", lambda root: {"train": [Fake()], "val": []})
+    params, y, kinds, names = collect("default", "unused", per_scene=500)
+    assert names == ["kitti/toy"] and len(y) == 500
+    assert float(params.alpha.min()) >= 2.0 - 1e-4

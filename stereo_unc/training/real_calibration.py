@@ -41,7 +41,7 @@ def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int =
     from stereo_unc.training.realdev import split
 
     pred = Predictor(weights, threads=threads)
-    pred.calibration_scale, pred.calibration_power = 1.0, 0.0  # the raw distribution
+    pred.calibration_scale, pred.calibration_power, pred.calibration_tail = 1.0, 0.0, 1.0  # the raw distribution
     rng = np.random.default_rng(seed)
     parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
     ys, kinds, names = [], [], []
