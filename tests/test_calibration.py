@@ -150,7 +150,7 @@ def test_fit_scale_power_finds_heavier_tails() -> None:
 def test_critical_scales_give_the_coverage_of_the_mixture_cdf() -> None:
     """fit_scale_power's fast path: each target's critical scale |y - gamma| / (V^power H(q)) decides the same
     inside / outside as the mixture CDF itself (calibration._PIT) at every scale, power and tail tried."""
-    from stereo_unc.calibration import LEVELS, _Critical, _PIT, coverage_from_pit, half_widths
+    from stereo_unc.calibration import _PIT, LEVELS, _Critical, coverage_from_pit, half_widths
 
     p = _params(3000, K=4, seed=3)
     y = _sample(p, 4) * 1.7 + 0.05

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +34,29 @@ from stereo_unc import mogel
 FIELDS = ("logits", "p", "gamma", "nu", "alpha", "beta")
 
 
+Collected = tuple[mogel.MoGParams, torch.Tensor, np.ndarray, list[str]]
+
+
+def _gather(scenes: Iterable[tuple[str, str, mogel.MoGParams, np.ndarray]], per_scene: int, seed: int) -> Collected:
+    """``per_scene`` random GT pixels of each (kind, name, params [1,H,W,K] or [H,W,K], GT [H,W]) scene: flat
+    params [n, K], GT [n], kind labels [n] and the scene names."""
+    rng = np.random.default_rng(seed)
+    parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
+    ys, kinds, names = [], [], []
+    for kind, name, params, gt in scenes:
+        ok = np.flatnonzero(np.isfinite(gt).ravel())
+        pick = torch.from_numpy(np.sort(rng.choice(ok, size=min(per_scene, ok.size), replace=False)))
+        for f in FIELDS:
+            t = getattr(params, f)
+            parts[f].append(t.reshape(-1, t.shape[-1])[pick])
+        ys.append(torch.from_numpy(gt.ravel()[pick.numpy()]).float())
+        kinds += [kind] * len(pick)
+        names.append(f"{kind}/{name}")
+    return mogel.MoGParams(**{f: torch.cat(parts[f]) for f in FIELDS}), torch.cat(ys), np.array(kinds), names
+
+
 def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int = 0,
-            threads: int | None = None) -> tuple[mogel.MoGParams, torch.Tensor, np.ndarray, list[str]]:
+            threads: int | None = None) -> Collected:
     """Uncalibrated MoG-EL parameters at ``per_scene`` random GT pixels of every clean train scene: flat
     params [n, K], GT [n], kind labels [n] and the scene names read."""
     from stereo_unc.inference.predictor import Predictor
@@ -42,54 +64,38 @@ def collect(weights: str, root: str | Path, per_scene: int = 10_000, seed: int =
 
     pred = Predictor(weights, threads=threads)
     pred.calibration_scale, pred.calibration_power, pred.calibration_tail = 1.0, 0.0, 1.0  # the raw distribution
-    rng = np.random.default_rng(seed)
-    parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
-    ys, kinds, names = [], [], []
-    for s in split(root)["train"]:
-        left, right, gt = s.load()
-        out = pred.predict(left, right, keep_params=True)
-        assert out.params is not None
-        ok = np.flatnonzero(np.isfinite(gt).ravel())
-        pick = torch.from_numpy(np.sort(rng.choice(ok, size=min(per_scene, ok.size), replace=False)))
-        for f in FIELDS:
-            t = getattr(out.params, f)
-            parts[f].append(t.reshape(-1, t.shape[-1])[pick])
-        ys.append(torch.from_numpy(gt.ravel()[pick.numpy()]).float())
-        kinds += [s.kind] * len(pick)
-        names.append(f"{s.kind}/{s.name}")
-    flat = mogel.MoGParams(**{f: torch.cat(parts[f]) for f in FIELDS})
-    return flat, torch.cat(ys), np.array(kinds), names
+
+    def scenes() -> Iterator[tuple[str, str, mogel.MoGParams, np.ndarray]]:
+        for s in split(root)["train"]:
+            left, right, gt = s.load()
+            out = pred.predict(left, right, keep_params=True)
+            assert out.params is not None
+            yield s.kind, s.name, out.params, gt
+
+    return _gather(scenes(), per_scene, seed)
 
 
-def collect_cached(weights: str, cache: str | Path, per_scene: int = 10_000,
-                   seed: int = 0) -> tuple[mogel.MoGParams, torch.Tensor, np.ndarray, list[str]]:
+def collect_cached(weights: str, cache: str | Path, per_scene: int = 10_000, seed: int = 0) -> Collected:
     """As :func:`collect`, from the clean train scenes of a cue_fit cache through the cue head of ``weights``."""
+    from stereo_unc.errors import DatasetError, WeightsError
     from stereo_unc.training.cue_fit import load_cached, predict_head
     from stereo_unc.weights import load_weights
 
     model = load_weights(weights).model
     if getattr(model, "cue", None) is None:
-        raise SystemExit(f"error: --cache needs weights with a cue head; {weights} has none")
+        raise WeightsError(f"--cache needs weights with a cue head; {weights} has none")
     cfg = model.cfg
     alt = str(getattr(cfg, "cue_alt", "kept"))
-    rng = np.random.default_rng(seed)
-    parts: dict[str, list[torch.Tensor]] = {f: [] for f in FIELDS}
-    ys, kinds, names = [], [], []
     paths = sorted(p for p in Path(cache, "train").glob("*.npz") if "@" not in p.name)
     if not paths:
-        raise SystemExit(f"error: no clean train scenes under {Path(cache, 'train')}")
-    for path in paths:
-        s = load_cached(path)
-        p, _ = predict_head(model.cue, s, int(cfg.K), float(cfg.alpha_min), alt=alt)
-        ok = np.flatnonzero(np.isfinite(s.gt).ravel())
-        pick = torch.from_numpy(np.sort(rng.choice(ok, size=min(per_scene, ok.size), replace=False)))
-        for f in FIELDS:
-            t = getattr(p, f)
-            parts[f].append(t.reshape(-1, t.shape[-1])[pick])
-        ys.append(torch.from_numpy(s.gt.ravel()[pick.numpy()]).float())
-        kinds += [s.kind] * len(pick)
-        names.append(f"{s.kind}/{s.name}")
-    return mogel.MoGParams(**{f: torch.cat(parts[f]) for f in FIELDS}), torch.cat(ys), np.array(kinds), names
+        raise DatasetError(f"no clean train scenes under {Path(cache, 'train')}")
+
+    def scenes() -> Iterator[tuple[str, str, mogel.MoGParams, np.ndarray]]:
+        for path in paths:
+            s = load_cached(path)
+            yield s.kind, s.name, predict_head(model.cue, s, int(cfg.K), float(cfg.alpha_min), alt=alt)[0], s.gt
+
+    return _gather(scenes(), per_scene, seed)
 
 
 def tail_grid(alpha_min: float, step: float = 0.1) -> tuple[float, ...]:
@@ -139,10 +145,15 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if Path(a.out).exists() and not a.overwrite:
         raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
-    if a.cache:
-        params, y, kinds, names = collect_cached(a.weights, a.cache, a.per_scene)
-    else:
-        params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
+    from stereo_unc.errors import StereoUncError
+
+    try:
+        if a.cache:
+            params, y, kinds, names = collect_cached(a.weights, a.cache, a.per_scene)
+        else:
+            params, y, kinds, names = collect(a.weights, a.root, a.per_scene, threads=a.threads)
+    except StereoUncError as e:
+        raise SystemExit(f"error: {e}") from None
     tails = (1.0,) if a.no_tail else tail_grid(_alpha_min(a.weights))
     cal = fit_scale_power(params, y, kinds, tails=tails)
     meta = {**cal.to_dict(), "tails_searched": list(tails), "scenes": names, "split": "docs/realdev_split.md (train)",
