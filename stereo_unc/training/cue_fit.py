@@ -320,7 +320,7 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     and their corrupted copies, no validation scene - the out-of-fold part of a cache whose ``source`` was trained
     with ``data.holdout_fold = k``."""
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training.realdev import fold_of, split
+    from stereo_unc.training.realdev import split, split_fold
     from stereo_unc.weights import LoadedWeights
 
     if threads:
@@ -329,10 +329,7 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     pr = Predictor(loaded=LoadedWeights(model, "cue-cache", "", source))
     parts = split(root)
     if fold >= 0:
-        if not 0 <= fold < folds:
-            raise ValueError(f"fold {fold} needs 0 <= fold < folds = {folds}")
-        of = fold_of(parts["train"], folds)
-        parts = {"train": [s for s in parts["train"] if of[f"{s.kind}/{s.name}"] == fold], "val": []}
+        parts = {"train": split_fold(parts["train"], folds, fold, "--fold")[1], "val": []}
     jobs: list[tuple[str, Any, str | None]] = [(sub, s, None) for sub in ("train", "val") for s in parts[sub]]
     jobs += [("train", s, c) for c in corruptions for s in parts["train"]]
     paths = []
@@ -444,7 +441,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if a.cmd == "cache":
         corr = [x for x in a.corrupt.split(",") if x]
-        build_cache(a.root, a.out, source=a.source, corruptions=corr, threads=a.threads, folds=a.folds, fold=a.fold)
+        from stereo_unc.errors import StereoUncError
+
+        try:
+            build_cache(a.root, a.out, source=a.source, corruptions=corr, threads=a.threads, folds=a.folds,
+                        fold=a.fold)
+        except StereoUncError as e:
+            raise SystemExit(f"error: {e}") from None
         return
     torch.set_num_threads(getattr(a, "threads", 1) or 1)
     if a.cmd == "fit":

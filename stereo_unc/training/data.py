@@ -151,19 +151,13 @@ class RealDevCrops(_Crops):
     cross-fitting fold k (``data.folds``, stereo_unc.training.realdev.fold_of) are left out too."""
 
     def __init__(self, cfg: dict[str, Any], seed: int, with_sgbm: bool) -> None:
-        from stereo_unc.errors import OptionError
         from stereo_unc.evaluation.corrupt import parse_corruptions
-        from stereo_unc.training.realdev import fold_of, split
+        from stereo_unc.training.realdev import split, split_fold
 
         d = cfg["data"]
         train = split(d["root"])["train"]
-        hold = int(d.get("holdout_fold", -1))
-        if hold >= 0:
-            folds = int(d.get("folds", 1))
-            if not 0 <= hold < folds:
-                raise OptionError(f"data.holdout_fold = {hold} needs 0 <= it < data.folds = {folds}")
-            fold = fold_of(train, folds)
-            train = [s for s in train if fold[f"{s.kind}/{s.name}"] != hold]
+        if int(d.get("holdout_fold", -1)) >= 0:  # (configs saved before cross-fitting have neither key)
+            train = split_fold(train, int(d.get("folds", 1)), int(d["holdout_fold"]), "data.holdout_fold")[0]
         self.kinds = sorted({s.kind for s in train})
         self.scenes = {k: [s for s in train if s.kind == k] for k in self.kinds}
         self._pairs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}

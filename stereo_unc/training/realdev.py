@@ -77,3 +77,15 @@ def fold_of(train: list[Scene], folds: int) -> dict[str, int]:
             out[f"{s.kind}/{s.name}"] = i % folds
     return out
 
+
+def split_fold(train: list[Scene], folds: int, fold: int, what: str = "fold") -> tuple[list[Scene], list[Scene]]:
+    """The training scenes outside and inside cross-fitting fold ``fold`` of ``folds`` (:func:`fold_of`);
+    a fold outside ``0 .. folds - 1`` is an OptionError naming the setting ``what``."""
+    from stereo_unc.errors import OptionError
+
+    if not 0 <= fold < folds:
+        raise OptionError(f"{what} = {fold} needs 0 <= it < the number of folds ({folds})")
+    of = fold_of(train, folds)
+    return ([s for s in train if of[f"{s.kind}/{s.name}"] != fold],
+            [s for s in train if of[f"{s.kind}/{s.name}"] == fold])
+
