@@ -87,6 +87,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--no-exposure", action="store_true",
                     help="models see dark pairs as they are (no stereo_unc.inference.exposure gain)")
+    ap.add_argument("--no-denoise", action="store_true",
+                    help="models see very noisy pairs as they are (no stereo_unc.inference.denoise smoothing)")
     ap.add_argument("--per-kind", type=int, default=None, help="only the first N scenes of each kind")
     ap.add_argument("--no-predictive", action="store_true", help="skip NLL / coverage (the slow part)")
     ap.add_argument("--json", default=None)
@@ -106,7 +108,7 @@ def main() -> None:
         corrs = [None, *parse_corruptions(a.corrupt)]
     rows: list[dict[str, Any]] = []
     for w in a.weights:
-        pr = Predictor(w, threads=a.threads, exposure=not a.no_exposure)
+        pr = Predictor(w, threads=a.threads, exposure=not a.no_exposure, denoise=not a.no_denoise)
         for corr in corrs:
             for kind, name, load in items:
                 left, right, gt = load()

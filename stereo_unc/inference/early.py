@@ -3,11 +3,11 @@
 A cold ``predict`` spends 1.3-1.6 s importing torch on one core while the other idles. The SGBM-prior models'
 classical inputs need only OpenCV and numpy: :func:`start` reads the first pair and runs what
 :meth:`stereo_unc.inference.predictor.Predictor.predict` will run on it - the optional resize (``scale``), the
-exposure gain, the coarse range pass, SGBM on the left and the mirrored pair and, for a blend that falls back
-to the comparator, SGBM on the pair as given - and files the results in
-:mod:`stereo_unc.inference.ahead`, keyed by the exact arrays and settings. The predictor's own calls then take
-them; where anything differs (other weights, options or images) they compute as usual, so outputs never
-depend on whether this ran. Nothing here reports errors: the main path meets them itself.
+exposure gain and the smoothing of very noisy pairs (stereo_unc.inference.photometric), the coarse range pass, SGBM
+on the left and the mirrored pair and, for a blend that falls back to the comparator, SGBM on the pair as given -
+and files the results in :mod:`stereo_unc.inference.ahead`, keyed by the exact arrays and settings. The predictor's
+own calls then take them; where anything differs (other weights, options or images) they compute as usual, so
+outputs never depend on whether this ran. Nothing here reports errors: the main path meets them itself.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import Any
 
 import cv2
 
-from stereo_unc.inference.exposure import normalise_exposure
+from stereo_unc.inference.photometric import prepare_pair
 from stereo_unc.inference.range import MIN_SIZE, estimate_range_ahead, range_levels, working_pair
 from stereo_unc.inference.sgbm import right_disparity_ahead, sgbm_ahead
 from stereo_unc.io.images import read_pair
@@ -78,7 +78,7 @@ def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | 
             return
         left, right = working_pair(left, right, scale)
         l0, r0 = left, right
-        left, right, _ = normalise_exposure(left, right)
+        left, right = prepare_pair(left, right)
         sx = W / left.shape[1]
         est = estimate_range_ahead(left, right) if max_disp is None else None
         if max_disp is None and est is None:

@@ -69,10 +69,3 @@ def normalise_exposure(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray,
     g = exposure_gain(left, right)
     return apply_gain(left, g.gain), apply_gain(right, g.gain), g
 
-
-def exposure_into_meta(left: np.ndarray, right: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`normalise_exposure`, its record written to ``meta["exposure"]`` (both predictors' step before the
-    range pass)."""
-    left, right, g = normalise_exposure(left, right)
-    meta["exposure"] = g.record()
-    return left, right

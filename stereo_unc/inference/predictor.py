@@ -60,10 +60,11 @@ class Predictor:
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
                  downsample: int | None = None, amp: bool = False, loaded: LoadedWeights | None = None,
-                 exposure: bool = True) -> None:
+                 exposure: bool = True, denoise: bool = True) -> None:
         """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``.
         ``exposure``: bring under-exposed pairs up by one common gain before a model sees them
-        (stereo_unc.inference.exposure; never for SGBM, the plain comparator)."""
+        (stereo_unc.inference.exposure); ``denoise``: smooth very noisy pairs (stereo_unc.inference.denoise).
+        Neither ever runs for SGBM, the plain comparator (stereo_unc.inference.photometric)."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
@@ -98,6 +99,7 @@ class Predictor:
         self._levels: tuple[float, ...] = ()  # interval levels of the predict() call under way
         self._interval_s = 0.0  # seconds it spent on them
         self.exposure = exposure and self.model is not None
+        self.denoise = denoise and self.model is not None
 
     @property
     def name(self) -> str:
@@ -230,7 +232,7 @@ class Predictor:
         sx = W / w
         t = time.perf_counter()
         l0, r0 = left, right
-        left, right = self._exposure(left, right, meta)
+        left, right = self._photometric(left, right, meta)
         md = self._range(left, right, max_disp, sx, meta)
         given = self._given(l0, r0, left, md, max_disp, sx)
         timings["range"] = time.perf_counter() - t
@@ -238,13 +240,13 @@ class Predictor:
         return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
                                  self.describe())
 
-    def _exposure(self, left: np.ndarray, right: np.ndarray, meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """Under-exposed pairs brought up by one common gain (stereo_unc.inference.exposure), noted in ``meta``."""
-        if not self.exposure:
-            return left, right
-        from stereo_unc.inference.exposure import exposure_into_meta
+    def _photometric(self, left: np.ndarray, right: np.ndarray,
+                     meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """The exposure gain and the smoothing of very noisy pairs (stereo_unc.inference.photometric), noted in
+        ``meta``."""
+        from stereo_unc.inference.photometric import prepare_pair
 
-        return exposure_into_meta(left, right, meta)
+        return prepare_pair(left, right, meta, exposure=self.exposure, denoise=self.denoise)
 
     @staticmethod
     def _range(left: np.ndarray, right: np.ndarray, max_disp: int | None, sx: float, meta: dict[str, Any]) -> int:
@@ -278,7 +280,7 @@ class Predictor:
         for i, (left, right) in enumerate(zip(lefts, rights, strict=True)):
             meta: dict[str, Any] = {"input_size": [left.shape[1], left.shape[0]], "scale": 1.0}
             l0, r0 = left, right
-            left, right = self._exposure(left, right, meta)
+            left, right = self._photometric(left, right, meta)
             lefts[i], rights[i] = left, right
             mds.append(self._range(left, right, max_disp, 1.0, meta))
             metas.append(meta)

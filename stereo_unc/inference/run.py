@@ -31,8 +31,9 @@ if TYPE_CHECKING:  # torch is imported by the torch predictor only: the lite run
 MEMORY_ENV = "STEREO_UNC_MAX_MEMORY_GB"
 
 #: the predictor's ``meta`` entries copied into the sidecar as they are: the range decision (``decision``,
-#: ``doubt``), the exposure gain, the range guard's clamped / flagged pixels and the variance bound
-SIDECAR_GUARDS = ("range", "exposure", "range_guard", "variance_bound")
+#: ``doubt``), the exposure gain, the smoothing of very noisy pairs, the range guard's clamped / flagged pixels and
+#: the variance bound
+SIDECAR_GUARDS = ("range", "exposure", "denoise", "range_guard", "variance_bound")
 
 
 @dataclass
@@ -406,8 +407,9 @@ def predict_one(predictor: Predictor | LitePredictor, left_path: Path, right_pat
         "sparsity": sparse_info,
         "tiling": pred.meta.get("tiling"),
         "batch": pred.meta.get("batch"),
-        # how the range was decided and whether it is doubted, the exposure gain, the clamp to the range and the
-        # variance bound (stereo_unc.inference.range / exposure / prediction); None where a step did not run
+        # how the range was decided and whether it is doubted, the exposure gain and smoothing, the clamp to the
+        # range and the variance bound (stereo_unc.inference.range / photometric / prediction); None where a step
+        # did not run
         **{k: pred.meta.get(k) for k in SIDECAR_GUARDS},
     }
     if "summary" in pred.meta:

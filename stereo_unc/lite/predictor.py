@@ -35,7 +35,8 @@ class LitePredictor:
     runtime = "lite"
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
-                 downsample: int | None = None, amp: bool = False, exposure: bool = True) -> None:
+                 downsample: int | None = None, amp: bool = False, exposure: bool = True,
+                 denoise: bool = True) -> None:
         import cv2
 
         from stereo_unc.weights import get_record
@@ -66,6 +67,7 @@ class LitePredictor:
         self.calibration_tail = float(getattr(cfg, "calibration_tail", 1.0))
         check_calibration(self.calibration_scale, self.calibration_power, self.calibration_tail)
         self.exposure = exposure
+        self.denoise = denoise
 
     @property
     def name(self) -> str:
@@ -105,10 +107,9 @@ class LitePredictor:
         left, right = working_pair(left, right, scale)
         sx = W / left.shape[1]
         t = time.perf_counter()
-        if self.exposure:
-            from stereo_unc.inference.exposure import exposure_into_meta
+        from stereo_unc.inference.photometric import prepare_pair
 
-            left, right = exposure_into_meta(left, right, meta)
+        left, right = prepare_pair(left, right, meta, exposure=self.exposure, denoise=self.denoise)
         md = search_range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)

@@ -146,7 +146,8 @@ class RealDevCrops(_Crops):
     """Random crops of the real-dev TRAINING split (stereo_unc.training.realdev; the validation scenes are never
     read), each pair first corrupted by a spec drawn from ``data.corrupt`` with probability 1 - ``data.p_clean``
     (stereo_unc.evaluation.corrupt, seeded per item, so a scene gets new noise every time it is drawn) and then
-    brought up by the predictor's exposure gain (stereo_unc.inference.exposure), as inference sees it. KITTI and
+    brought up by the predictor's exposure gain and, when very noisy, smoothed (stereo_unc.inference.photometric),
+    as inference sees it. KITTI and
     Middlebury are drawn alternately (equal weight); GT inf = unknown. With ``data.holdout_fold = k`` the scenes of
     cross-fitting fold k (``data.folds``, stereo_unc.training.realdev.fold_of) are left out too."""
 
@@ -172,7 +173,7 @@ class RealDevCrops(_Crops):
         return self._pairs[key]
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        from stereo_unc.inference.exposure import normalise_exposure
+        from stereo_unc.inference.photometric import prepare_pair
 
         rng = np.random.default_rng(derive_seed(self.seed, int(i), _TRAIN_STREAM))
         pool = self.scenes[self.kinds[int(i) % len(self.kinds)]]
@@ -186,7 +187,7 @@ class RealDevCrops(_Crops):
             c = self.corrupt[int(rng.integers(len(self.corrupt)))]
             # the whole views, as the suite corrupts them (vignetting is centred on the image, not the crop)
             left, right = c.apply(left, right, f"train/{s.kind}/{s.name}#{i}")
-        left, right, _ = normalise_exposure(left, right)
+        left, right = prepare_pair(left, right)
         sl = (slice(y0, y0 + h), slice(x0, x0 + w))
         crop = {"left": left[sl], "right": right[sl], "disp": np.where(known & (gt > 0), gt, np.inf)[sl]}
         return self._tensors(crop, rng)
