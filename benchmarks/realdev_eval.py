@@ -89,6 +89,8 @@ def main() -> None:
                     help="models see dark pairs as they are (no stereo_unc.inference.exposure gain)")
     ap.add_argument("--no-denoise", action="store_true",
                     help="models see very noisy pairs as they are (no stereo_unc.inference.denoise smoothing)")
+    ap.add_argument("--no-view-match", action="store_true",
+                    help="models see differently exposed views as they are (no stereo_unc.inference.view_match)")
     ap.add_argument("--per-kind", type=int, default=None, help="only the first N scenes of each kind")
     ap.add_argument("--no-predictive", action="store_true", help="skip NLL / coverage (the slow part)")
     ap.add_argument("--json", default=None)
@@ -108,7 +110,8 @@ def main() -> None:
         corrs = [None, *parse_corruptions(a.corrupt)]
     rows: list[dict[str, Any]] = []
     for w in a.weights:
-        pr = Predictor(w, threads=a.threads, exposure=not a.no_exposure, denoise=not a.no_denoise)
+        pr = Predictor(w, threads=a.threads, exposure=not a.no_exposure, denoise=not a.no_denoise,
+                       view_match=not a.no_view_match)
         for corr in corrs:
             for kind, name, load in items:
                 left, right, gt = load()

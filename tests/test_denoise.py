@@ -69,7 +69,7 @@ def test_prepare_pair_runs_the_gain_then_the_smoothing_and_records_both() -> Non
     lg, _ = prepare_pair(dark, dark.copy(), only_gain, denoise=False)
     assert "denoise" not in only_gain and noise_sigma(lg) > noise_sigma(lo)
     none: dict = {}
-    ln, rn = prepare_pair(dark, dark, none, exposure=False, denoise=False)
+    ln, rn = prepare_pair(dark, dark, none, view_match=False, exposure=False, denoise=False)
     assert ln is dark and rn is dark and none == {}
 
 

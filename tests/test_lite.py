@@ -58,7 +58,8 @@ def _assert_close(ref, lite) -> None:
     assert set(ref.meta["timings_s"]) == set(lite.meta["timings_s"])
     assert set(ref.meta["predictor"]) == set(lite.meta["predictor"])
     assert lite.meta["predictor"]["runtime"] == "lite" and ref.meta["predictor"]["runtime"] == "torch"
-    for k in ("range", "max_disp", "max_disp_source", "exposure", "denoise", "input_size", "scale", "outputs", "notes"):
+    for k in ("range", "max_disp", "max_disp_source", "view_match", "exposure", "denoise", "input_size", "scale",
+              "outputs", "notes"):
         assert ref.meta.get(k) == lite.meta.get(k), k
     assert ref.meta["range_guard"]["max_disp"] == lite.meta["range_guard"]["max_disp"]
     s, t = ref.meta["summary"], lite.meta["summary"]

@@ -51,9 +51,11 @@ def test_network_outputs_and_sidecar(tmp_path, pair_files, tiny_checkpoint, caps
     assert a.shape == (96, 160) and (a > 0).all() and "px^2" in meta["units"]
     assert len(rec["summary"]["pi"]) == 3 and abs(sum(rec["summary"]["pi"]) - 1) < 1e-3
     assert rec["weights"]["sha256"] and rec["timings_s"]["network"] > 0
-    # the guards say what they did: range decision and doubt, exposure gain, smoothing, clamp, variance bound
+    # the guards say what they did: range decision and doubt, view matching, exposure gain, smoothing, clamp,
+    # variance bound
     assert {"decision", "doubt"} <= set(rec["range"]) and rec["exposure"]["applied"] is False
     assert rec["denoise"]["applied"] is False and rec["denoise"]["noise_sigma"] >= 0
+    assert rec["view_match"]["applied"] is False and rec["view_match"]["difference_grey"] >= 0
     assert rec["range_guard"]["max_disp"] == rec["options"]["max_disp_used"]
     c = rec["variance_bound"]["max_px2"]
     assert c == rec["options"]["max_disp_used"] ** 2 / 4 and rec["value_ranges"]["epistemic"][1] < c

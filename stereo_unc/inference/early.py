@@ -89,12 +89,13 @@ def _work(left_path: str, right_path: str, cfg: dict[str, Any], max_disp: int | 
         if cfg.get("cue_head"):
             right_disparity_ahead(left, right, md)
         if cfg.get("cue_blend") and cfg.get("cue_alt") == "comparator":  # Predictor.prior_for's comparator
-            if l0 is not left and max_disp is None:
+            changed = l0 is not left or r0 is not right
+            if changed and max_disp is None:
                 est0 = estimate_range_ahead(l0, r0)
                 if est0 is None:
                     return
                 md = range_levels(est0, l0.shape[1], None, sx, {})
-            elif l0 is not left:
+            elif changed:
                 md = range_levels(None, l0.shape[1], max_disp, sx, {})
             sgbm_ahead(l0, r0, md)
     except Exception:  # noqa: BLE001, S110 - the main path recomputes and reports whatever failed here

@@ -1,9 +1,11 @@
 """The photometric steps every network predictor runs on a pair before its range pass, in one place.
 
-1. the exposure gain of under-exposed pairs (stereo_unc.inference.exposure);
-2. edge-preserving smoothing of very noisy pairs, on the gained views (stereo_unc.inference.denoise).
+1. the right view's intensities matched to the left's when the two are exposed very differently
+   (stereo_unc.inference.view_match);
+2. the exposure gain of under-exposed pairs (stereo_unc.inference.exposure);
+3. edge-preserving smoothing of very noisy pairs, on the gained views (stereo_unc.inference.denoise).
 
-Both leave a normally exposed, normally noisy pair bit for bit as it is. SGBM, the plain comparator, never runs
+Each leaves a normally exposed, normally noisy pair bit for bit as it is. SGBM, the plain comparator, never runs
 them. Training on real pairs (stereo_unc.training.data) and the early classical steps
 (stereo_unc.inference.early) call the same function, so they see what the predictor sees.
 """
@@ -16,12 +18,19 @@ import numpy as np
 
 from stereo_unc.inference.denoise import denoise_pair
 from stereo_unc.inference.exposure import normalise_exposure
+from stereo_unc.inference.view_match import match_views
 
 
 def prepare_pair(left: np.ndarray, right: np.ndarray, meta: dict[str, Any] | None = None, *,
-                 exposure: bool = True, denoise: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                 view_match: bool = True, exposure: bool = True,
+                 denoise: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The uint8 RGB pair after the steps of the module docstring that are switched on; each step that ran
-    writes its record to ``meta`` (``meta["exposure"]``, ``meta["denoise"]``) when ``meta`` is given."""
+    writes its record to ``meta`` (``meta["view_match"]``, ``meta["exposure"]``, ``meta["denoise"]``) when
+    ``meta`` is given."""
+    if view_match:
+        right, m = match_views(left, right)
+        if meta is not None:
+            meta["view_match"] = m.record()
     if exposure:
         left, right, g = normalise_exposure(left, right)
         if meta is not None:

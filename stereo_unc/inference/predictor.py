@@ -60,10 +60,11 @@ class Predictor:
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
                  downsample: int | None = None, amp: bool = False, loaded: LoadedWeights | None = None,
-                 exposure: bool = True, denoise: bool = True) -> None:
+                 exposure: bool = True, denoise: bool = True, view_match: bool = True) -> None:
         """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``.
         ``exposure``: bring under-exposed pairs up by one common gain before a model sees them
-        (stereo_unc.inference.exposure); ``denoise``: smooth very noisy pairs (stereo_unc.inference.denoise).
+        (stereo_unc.inference.exposure); ``denoise``: smooth very noisy pairs (stereo_unc.inference.denoise);
+        ``view_match``: match a very differently exposed right view to the left (stereo_unc.inference.view_match).
         Neither ever runs for SGBM, the plain comparator (stereo_unc.inference.photometric)."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -100,6 +101,7 @@ class Predictor:
         self._interval_s = 0.0  # seconds it spent on them
         self.exposure = exposure and self.model is not None
         self.denoise = denoise and self.model is not None
+        self.view_match = view_match and self.model is not None
 
     @property
     def name(self) -> str:
@@ -147,13 +149,14 @@ class Predictor:
                 out.append(torch.from_numpy(sgbm(l0, r0, md0).disparity)[None, None])
         return tuple(t.to(self.device) for t in out)
 
-    def _given(self, l0: np.ndarray, r0: np.ndarray, left: np.ndarray, md: int, max_disp: int | None,
-               sx: float) -> tuple[np.ndarray, np.ndarray, int] | None:
-        """The comparator's inputs (:meth:`prior_for`): the pair before the gain and its own range (the same
-        range when no gain was applied); None when the model does not need them."""
+    def _given(self, l0: np.ndarray, r0: np.ndarray, left: np.ndarray, right: np.ndarray, md: int,
+               max_disp: int | None, sx: float) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """The comparator's inputs (:meth:`prior_for`): the pair before the photometric steps and its own range
+        (the same range when no step changed the pair); None when the model does not need them."""
         if self.model is None or not self.needs_comparator:
             return None
-        return l0, r0, md if l0 is left else search_range(l0, r0, max_disp, sx, {})
+        same = l0 is left and r0 is right
+        return l0, r0, md if same else search_range(l0, r0, max_disp, sx, {})
 
     @property
     def has_uncertainty(self) -> bool:
@@ -234,7 +237,7 @@ class Predictor:
         l0, r0 = left, right
         left, right = self._photometric(left, right, meta)
         md = self._range(left, right, max_disp, sx, meta)
-        given = self._given(l0, r0, left, md, max_disp, sx)
+        given = self._given(l0, r0, left, right, md, max_disp, sx)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, keep_params, timings, tile_rows, tile_overlap=tile_overlap, given=given)
         return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
@@ -242,11 +245,12 @@ class Predictor:
 
     def _photometric(self, left: np.ndarray, right: np.ndarray,
                      meta: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """The exposure gain and the smoothing of very noisy pairs (stereo_unc.inference.photometric), noted in
-        ``meta``."""
+        """View matching, the exposure gain and the smoothing of very noisy pairs (stereo_unc.inference.photometric),
+        noted in ``meta``."""
         from stereo_unc.inference.photometric import prepare_pair
 
-        return prepare_pair(left, right, meta, exposure=self.exposure, denoise=self.denoise)
+        return prepare_pair(left, right, meta, view_match=self.view_match, exposure=self.exposure,
+                            denoise=self.denoise)
 
     @staticmethod
     def _range(left: np.ndarray, right: np.ndarray, max_disp: int | None, sx: float, meta: dict[str, Any]) -> int:
@@ -286,7 +290,8 @@ class Predictor:
             metas.append(meta)
             if self.has_sgbm_prior:
                 t = time.perf_counter()
-                priors.append(self.prior_for(left, right, mds[-1], self._given(l0, r0, left, mds[-1], max_disp, 1.0)))
+                given = self._given(l0, r0, left, right, mds[-1], max_disp, 1.0)
+                priors.append(self.prior_for(left, right, mds[-1], given))
                 t_sgbm += time.perf_counter() - t
         lt = torch.cat([to_tensor(a, self.device) for a in lefts])
         rt = torch.cat([to_tensor(b, self.device) for b in rights])

@@ -31,9 +31,9 @@ if TYPE_CHECKING:  # torch is imported by the torch predictor only: the lite run
 MEMORY_ENV = "STEREO_UNC_MAX_MEMORY_GB"
 
 #: the predictor's ``meta`` entries copied into the sidecar as they are: the range decision (``decision``,
-#: ``doubt``), the exposure gain, the smoothing of very noisy pairs, the range guard's clamped / flagged pixels and
-#: the variance bound
-SIDECAR_GUARDS = ("range", "exposure", "denoise", "range_guard", "variance_bound")
+#: ``doubt``), the matching of very differently exposed views, the exposure gain, the smoothing of very noisy pairs,
+#: the range guard's clamped / flagged pixels and the variance bound
+SIDECAR_GUARDS = ("range", "view_match", "exposure", "denoise", "range_guard", "variance_bound")
 
 
 @dataclass

@@ -36,7 +36,7 @@ class LitePredictor:
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,
                  downsample: int | None = None, amp: bool = False, exposure: bool = True,
-                 denoise: bool = True) -> None:
+                 denoise: bool = True, view_match: bool = True) -> None:
         import cv2
 
         from stereo_unc.weights import get_record
@@ -68,6 +68,7 @@ class LitePredictor:
         check_calibration(self.calibration_scale, self.calibration_power, self.calibration_tail)
         self.exposure = exposure
         self.denoise = denoise
+        self.view_match = view_match
 
     @property
     def name(self) -> str:
@@ -109,7 +110,8 @@ class LitePredictor:
         t = time.perf_counter()
         from stereo_unc.inference.photometric import prepare_pair
 
-        left, right = prepare_pair(left, right, meta, exposure=self.exposure, denoise=self.denoise)
+        left, right = prepare_pair(left, right, meta, view_match=self.view_match, exposure=self.exposure,
+                                   denoise=self.denoise)
         md = search_range(left, right, max_disp, sx, meta)
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
