@@ -65,7 +65,7 @@ class Predictor:
         ``exposure``: bring under-exposed pairs up by one common gain before a model sees them
         (stereo_unc.inference.exposure); ``denoise``: smooth very noisy pairs (stereo_unc.inference.denoise);
         ``view_match``: match a very differently exposed right view to the left (stereo_unc.inference.view_match).
-        Neither ever runs for SGBM, the plain comparator (stereo_unc.inference.photometric)."""
+        None of them runs for SGBM, the plain comparator (stereo_unc.inference.photometric)."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
