@@ -1,7 +1,8 @@
 """From which histogram difference the right view should be matched to the left (stereo_unc.inference.view_match),
 chosen on the real-dev TRAIN scenes, clean and under the seeded exposure corruptions.
 
-    python benchmarks/view_match_sweep.py [--corrupt exposure:1,exposure:3,exposure:5] [--scenes N] --out ROWS.jsonl
+    python benchmarks/view_match_sweep.py [--corrupt exposure:1,exposure:3,exposure:5] [--scenes N] --out ROWS.jsonl \
+        [--overwrite]
     python benchmarks/view_match_sweep.py --summarise ROWS.jsonl [--thresholds 0,4,8,12,15,20]
 
 For every train scene, clean and under each corruption (both views, stereo_unc.evaluation.corrupt): the views'
@@ -15,52 +16,39 @@ matching, and the mean EPE per cell.
 from __future__ import annotations
 
 import argparse
-import json
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
+from train_sweep import WORSE, arguments, load_rows, row_writer, run, train_scenes
 
-ROOT = Path(__file__).resolve().parents[1]
-WORSE = 1.10
+#: a (kind, condition) cell may be this much worse than never matching
 CELL_SLACK = 1.01
 
 
 def sweep(a: argparse.Namespace) -> None:
+    from realdev_eval import epe
+
     from stereo_unc.evaluation.corrupt import parse_corruptions
-    from stereo_unc.evaluation.evaluate import metric_disparity
-    from stereo_unc.evaluation.metrics import kitti_fill
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.inference.view_match import histogram_difference, match_to
-    from stereo_unc.training.realdev import split
 
-    scenes = split(a.root)["train"]
-    if a.scenes:
-        scenes = scenes[:: max(1, len(scenes) // a.scenes)][: a.scenes]
     sgbm, model = Predictor("sgbm", threads=a.threads), Predictor("default", threads=a.threads, view_match=False)
-    with open(a.out, "a") as f:
-        for s in scenes:
+    with row_writer(a.out, a.overwrite) as write:
+        for s in train_scenes(a.root, a.scenes):
             left, right, gt = s.load()
-            ok = np.isfinite(gt)
             md = 192 if s.kind == "kitti" else None
-
-            def epe(pred: object, gt: np.ndarray = gt, ok: np.ndarray = ok) -> float:
-                return float(np.abs(kitti_fill(metric_disparity(pred)) - gt)[ok].mean())
-
             for c in [None, *parse_corruptions(a.corrupt)]:
                 lc, rc = (left, right) if c is None else c.apply(left, right, f"{s.kind}/{s.name}")
                 rm = match_to(rc, lc)
-                row = {"name": s.name, "kind": s.kind, "cond": "clean" if c is None else c.label,
+                write({"name": s.name, "kind": s.kind, "cond": "clean" if c is None else c.label,
                        "w1": histogram_difference(lc, rc), "w1_after": histogram_difference(lc, rm),
-                       "sgbm": epe(sgbm.predict(lc, rc, max_disp=md)), "none": epe(model.predict(lc, rc, max_disp=md)),
-                       "match": epe(model.predict(lc, rm, max_disp=md))}
-                f.write(json.dumps(row) + "\n")
-                f.flush()
-                print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+                       "sgbm": epe(sgbm.predict(lc, rc, max_disp=md), gt),
+                       "none": epe(model.predict(lc, rc, max_disp=md), gt),
+                       "match": epe(model.predict(lc, rm, max_disp=md), gt)})
 
 
 def summarise(paths: list[str], thresholds: list[float]) -> str:
-    rows = [json.loads(line) for p in paths for line in open(p)]
+    rows = load_rows(paths)
     cells = sorted({(r["kind"], r["cond"]) for r in rows})
     out = [f"{len(rows)} rows; cells: " + " ".join(f"{k[0]}/{c}" for k, c in cells)]
     for t in [*thresholds, float("inf")]:
@@ -80,14 +68,7 @@ def summarise(paths: list[str], thresholds: list[float]) -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--root", default=str(ROOT.parent / "shared" / "data" / "real-dev"))
-    ap.add_argument("--corrupt", default="exposure:1,exposure:3,exposure:5")
-    ap.add_argument("--scenes", type=int, default=None, help="only N train scenes, evenly spaced")
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--summarise", nargs="+", default=None)
-    ap.add_argument("--thresholds", default="0,4,6,8,10,12,15,20")
+    ap = arguments(__doc__, "exposure:1,exposure:3,exposure:5", "0,4,6,8,10,12,15,20")
     a = ap.parse_args()
     if a.summarise:
         print(summarise(a.summarise, [float(x) for x in a.thresholds.split(",")]))
@@ -98,4 +79,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run(main)
