@@ -225,6 +225,34 @@ def test_fit_from_a_head_keeps_it_unless_training_beats_it():
     assert alt_of(train[0], "comparator") is train[0].comp
 
 
+def test_fit_with_a_teacher_keeps_its_disparity_and_refits_the_uncertainty():
+    """``teacher``: the new head's final disparity follows the teacher's (here a constant weight w = 0.27 between
+    SGBM's end and gamma), not the GT (at gamma), while its variance still learns where the errors are."""
+    from stereo_unc.training.cue_fit import CUE_VALID, FitConfig, fit, predict_head, score
+
+    def with_prior(s):
+        s.d0 = (s.gamma + 4.0).astype(np.float32)
+        s.cues[CUE_VALID] = 1.0  # every SGBM match kept: the blend's other end is d0 itself
+        return s
+
+    train = [with_prior(_toy_scene(i, k)) for i, k in ((0, "kitti"), (1, "middlebury"))]
+    val = [with_prior(_toy_scene(9, "kitti")), with_prior(_toy_scene(10, "middlebury"))]
+    cfg = FitConfig(K=2, width=8, steps=200, batch=2, crop_h=48, crop_w=64, lr=1e-2, val_every=100, blend=True)
+    teacher = CueHead(train[0].cues.shape[0], cfg.K, cfg.width, blend=True)
+    with torch.no_grad():
+        teacher.net[-1].weight[-1].zero_()
+        teacher.net[-1].bias[-1] = -1.0
+    torch.manual_seed(0)
+    head, _ = fit(train, val, cfg, log=lambda _m: None, teacher=teacher)
+    for s in val:
+        _, d = predict_head(head, s, cfg.K, cfg.alpha_min)
+        want = s.d0 + torch.sigmoid(torch.tensor(-1.0)).item() * (s.gamma - s.d0)
+        assert np.abs(d - want).mean() < 0.4, np.abs(d - want).mean()  # untaught: sigmoid(3) -> 2.7 px off
+    assert float(np.mean([m["spearman"] for m in score(head, val, cfg.K, cfg.alpha_min)["mean"].values()])) > 0.2
+    with pytest.raises(ValueError, match="blend"):
+        fit(train, val, FitConfig(K=2, width=8, steps=1), log=lambda _m: None, teacher=teacher)
+
+
 def test_range_estimate_flags_noise_and_keeps_textured_pairs():
     from stereo_unc.data.synthetic import SynthConfig, render_pair
     from stereo_unc.inference.predictor import estimate_range

@@ -68,6 +68,7 @@ class FitConfig:
     w_l1: float = 0.5  # with blend: weight of smooth-L1(final disparity, GT) beside the MoG-EL loss
     max_pixels: int = 8192  # GT pixels per crop that enter the loss
     alt: str = "kept"  # the blend's other end (HybridConfig.cue_alt): "kept" or "comparator"
+    w_teach: float = 2.0  # with a teacher: weight of smooth-L1(final disparity, the teacher's final disparity)
 
 
 def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False,
@@ -190,9 +191,17 @@ def score(head: CueHead, scenes: Sequence[CachedScene], K: int, alpha_min: float
 
 def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig,
         log: Callable[[str], None] = print,
-        init: dict[str, torch.Tensor] | None = None) -> tuple[CueHead, dict[str, Any]]:
+        init: dict[str, torch.Tensor] | None = None,
+        teacher: CueHead | None = None) -> tuple[CueHead, dict[str, Any]]:
     """Train a head (from ``init``, a head's state dict, when given); returns the best head on the validation
-    scenes (the starting head counts as step 0) and the history."""
+    scenes (the starting head counts as step 0) and the history.
+
+    With a ``teacher`` (a frozen blending head, e.g. the shipped one's) the disparity is the teacher's: the
+    MoG-EL loss is taken around the teacher's final disparity, and the new head's blend output only learns to
+    copy it (``w_teach`` x smooth-L1 between the two final disparities, no GT term), so the uncertainty is refit
+    while the answer stays where the teacher put it."""
+    if teacher is not None and not (cfg.blend and teacher.blend):
+        raise ValueError("a teacher needs blending heads (blend = True) on both sides")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     cin = int(train[0].cues.shape[0])
@@ -229,12 +238,22 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
                                  torch.from_numpy(xs))  # [C_out, n]
             g_k = torch.from_numpy(g.ravel()[known])
             raw_k = out[: 4 * cfg.K]
-            d_k = blend_disparity(torch.from_numpy(d0.ravel()[known]), g_k, out[4 * cfg.K]) if head.blend else g_k
-            p = _params(raw_k.T[:, :, None, None], d_k[:, None, None, None], cfg.K, cfg.alpha_min)
+            a_k = torch.from_numpy(d0.ravel()[known])
+            d_k = blend_disparity(a_k, g_k, out[4 * cfg.K]) if head.blend else g_k
             yt = torch.from_numpy(y.ravel()[known])
-            loss = mogel.loss(p, yt[:, None, None], None, cfg.lam)
-            if head.blend:
-                loss = loss + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d_k, yt)
+            if teacher is None:
+                p = _params(raw_k.T[:, :, None, None], d_k[:, None, None, None], cfg.K, cfg.alpha_min)
+                loss = mogel.loss(p, yt[:, None, None], None, cfg.lam)
+                if head.blend:
+                    loss = loss + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d_k, yt)
+            else:
+                with torch.no_grad():
+                    t_out = teacher.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
+                                              torch.from_numpy(xs))
+                    d_t = blend_disparity(a_k, g_k, t_out[-1])
+                p = _params(raw_k.T[:, :, None, None], d_t[:, None, None, None], cfg.K, cfg.alpha_min)
+                loss = (mogel.loss(p, yt[:, None, None], None, cfg.lam)
+                        + cfg.w_teach * torch.nn.functional.smooth_l1_loss(d_k, d_t))
             total = total + loss / cfg.batch
         total.backward()
         torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
@@ -430,6 +449,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     f.add_argument("--only-corrupt", default="", help="with --with-corrupted: only these copies, e.g. dark-3,noise-3")
     f.add_argument("--alt", default="kept", choices=("kept", "comparator"), help="the blend's other end")
     f.add_argument("--init-from", default=None, help="start from the cue head of these weights (name or path)")
+    f.add_argument("--teacher", default=None,
+                   help="keep the final disparity of the cue head of these weights (name or path): refit the "
+                        "uncertainty only")
     f.add_argument("--lr", type=float, default=FitConfig.lr)
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--threads", type=int, default=1)
@@ -471,10 +493,18 @@ def main(argv: Sequence[str] | None = None) -> None:
             from stereo_unc.weights import load_weights
 
             init = load_weights(a.init_from).model.cue.state_dict()
-        head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True), init=init)
+        teacher = None
+        if a.teacher:
+            from stereo_unc.weights import load_weights
+
+            teacher = load_weights(a.teacher).model.cue.eval()
+            for q in teacher.parameters():
+                q.requires_grad_(False)
+        head, info = fit(train, val, cfg, log=lambda m: print(m, flush=True), init=init, teacher=teacher)
         from stereo_unc.training.checkpoint import save_atomic
 
         save_atomic({"state": head.state_dict(), "cfg": dict(cfg.__dict__), "info": json.dumps(info),
+                     "teacher": a.teacher,
                      "train": [s.name for s in train], "val": [s.name for s in val]}, a.out)
         print(json.dumps(score(head, val, cfg.K, cfg.alpha_min, alt=cfg.alt)["mean"]))
         return
