@@ -21,7 +21,7 @@ from collections import defaultdict
 
 import cv2
 import numpy as np
-from train_sweep import WORSE, arguments, load_rows, row_writer, run, train_scenes
+from train_sweep import WORSE, arguments, dispatch, load_rows, row_writer, run, train_scenes
 
 
 def _variant(spec: str) -> tuple[float, int, float]:
@@ -85,13 +85,8 @@ def main() -> None:
     ap = arguments(__doc__, "noise:3,dark:3,noise:4,dark:4,noise:5,dark:5", "8,10,12")
     ap.add_argument("--variant", action="append", default=None, help="R:D:S (range sigma x noise, diameter, space)")
     a = ap.parse_args()
-    if a.summarise:
-        print(summarise(a.summarise, [float(x) for x in a.thresholds.split(",")]))
-        return
-    if not a.out:
-        ap.error("--out is needed to sweep")
     a.variant = a.variant or ["2:7:3", "3:7:3", "4:7:3", "6:7:3", "4:9:4.5"]
-    sweep(a)
+    dispatch(ap, a, summarise, sweep)
 
 
 if __name__ == "__main__":

@@ -65,6 +65,17 @@ def load_rows(paths: list[str]) -> list[dict[str, Any]]:
     return list(rows.values())
 
 
+def dispatch(ap: argparse.ArgumentParser, a: argparse.Namespace, summarise: Callable[[list[str], list[float]], str],
+             sweep: Callable[[argparse.Namespace], None]) -> None:
+    """Print ``summarise(--summarise files, --thresholds)`` when summarising, else ``sweep(a)`` (``--out`` needed)."""
+    if a.summarise:
+        print(summarise(a.summarise, [float(x) for x in a.thresholds.split(",")]))
+        return
+    if not a.out:
+        ap.error("--out is needed to sweep")
+    sweep(a)
+
+
 def run(main: Callable[[], None]) -> None:
     """``main()``, with the package's own errors (an existing ``--out``, a bad corruption spec, a missing scene)
     reported in one line and a non-zero exit instead of a traceback."""

@@ -19,7 +19,7 @@ import argparse
 from collections import defaultdict
 
 import numpy as np
-from train_sweep import WORSE, arguments, load_rows, row_writer, run, train_scenes
+from train_sweep import WORSE, arguments, dispatch, load_rows, row_writer, run, train_scenes
 
 #: a (kind, condition) cell may be this much worse than never matching
 CELL_SLACK = 1.01
@@ -69,13 +69,7 @@ def summarise(paths: list[str], thresholds: list[float]) -> str:
 
 def main() -> None:
     ap = arguments(__doc__, "exposure:1,exposure:3,exposure:5", "0,4,6,8,10,12,15,20")
-    a = ap.parse_args()
-    if a.summarise:
-        print(summarise(a.summarise, [float(x) for x in a.thresholds.split(",")]))
-        return
-    if not a.out:
-        ap.error("--out is needed to sweep")
-    sweep(a)
+    dispatch(ap, ap.parse_args(), summarise, sweep)
 
 
 if __name__ == "__main__":

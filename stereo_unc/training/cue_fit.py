@@ -234,8 +234,8 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
             if known.size > cfg.max_pixels:  # the loss on a random subset of the GT pixels
                 known = rng.choice(known, cfg.max_pixels, replace=False)
             ys, xs = np.divmod(known, y.shape[1])
-            out = head.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
-                                 torch.from_numpy(xs))  # [C_out, n]
+            pts = (torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys), torch.from_numpy(xs))
+            out = head.at_points(*pts)  # [C_out, n]
             g_k = torch.from_numpy(g.ravel()[known])
             raw_k = out[: 4 * cfg.K]
             a_k = torch.from_numpy(d0.ravel()[known])
@@ -248,9 +248,7 @@ def fit(train: Sequence[CachedScene], val: Sequence[CachedScene], cfg: FitConfig
                     loss = loss + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d_k, yt)
             else:
                 with torch.no_grad():
-                    t_out = teacher.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
-                                              torch.from_numpy(xs))
-                    d_t = blend_disparity(a_k, g_k, t_out[-1])
+                    d_t = blend_disparity(a_k, g_k, teacher.at_points(*pts)[-1])
                 p = _params(raw_k.T[:, :, None, None], d_t[:, None, None, None], cfg.K, cfg.alpha_min)
                 loss = (mogel.loss(p, yt[:, None, None], None, cfg.lam)
                         + cfg.w_teach * torch.nn.functional.smooth_l1_loss(d_k, d_t))
@@ -488,15 +486,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         train = [load_cached(p) for p in paths]
         val = [load_cached(p) for p in val_paths]
         cfg = FitConfig(K=a.K, steps=a.steps, blend=a.blend, seed=a.seed, alt=a.alt, lr=a.lr)
-        init = None
-        if a.init_from:
-            from stereo_unc.weights import load_weights
+        from stereo_unc.weights import load_weights
 
-            init = load_weights(a.init_from).model.cue.state_dict()
+        init = load_weights(a.init_from).model.cue.state_dict() if a.init_from else None
         teacher = None
         if a.teacher:
-            from stereo_unc.weights import load_weights
-
             teacher = load_weights(a.teacher).model.cue.eval()
             for q in teacher.parameters():
                 q.requires_grad_(False)
