@@ -55,7 +55,7 @@ def test_network_outputs_and_sidecar(tmp_path, pair_files, tiny_checkpoint, caps
     # variance bound
     assert {"decision", "doubt"} <= set(rec["range"]) and rec["exposure"]["applied"] is False
     assert rec["denoise"]["applied"] is False and rec["denoise"]["noise_sigma"] >= 0
-    assert rec["view_match"]["applied"] is False and rec["view_match"]["difference_grey"] >= 0
+    assert rec["view_match"]["difference_grey"] >= 0 and rec["view_match"]["points"] >= 0
     assert rec["range_guard"]["max_disp"] == rec["options"]["max_disp_used"]
     c = rec["variance_bound"]["max_px2"]
     assert c == rec["options"]["max_disp_used"] ** 2 / 4 and rec["value_ranges"]["epistemic"][1] < c

@@ -1,61 +1,91 @@
-"""Matching a very differently exposed right view to the left (stereo_unc.inference.view_match)."""
+"""Tone-mapping the right view onto the left at corresponding points (stereo_unc.inference.view_match)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from stereo_unc.inference.photometric import prepare_pair
-from stereo_unc.inference.view_match import MIN_DIFFERENCE, histogram_difference, match_to, match_views
-
-
-def _view(seed: int = 0, h: int = 64, w: int = 96) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    grey = np.clip(rng.normal(120.0, 40.0, (h, w)), 0, 255)
-    return np.stack([grey, 0.8 * grey + 20, 0.6 * grey + 40], axis=2).round().astype(np.uint8)
+from stereo_unc.inference.view_match import (
+    HIST_START,
+    MIN_POINTS,
+    histogram_difference,
+    match_to,
+    match_views,
+    quantile_lut,
+)
 
 
 def _exposed(img: np.ndarray, gain: float, gamma: float) -> np.ndarray:
     return np.clip(255.0 * (gain * img / 255.0) ** gamma, 0, 255).round().astype(np.uint8)
 
 
-def test_histogram_difference_is_the_mean_level_shift() -> None:
-    left = _view()
+def _warp_error(left: np.ndarray, right: np.ndarray, disp: np.ndarray) -> float:
+    """Mean |left(x) - right(x - d(x))| over the pixels whose true match lies in the right view."""
+    ys, xs = np.mgrid[: disp.shape[0], : disp.shape[1]]
+    xr = np.round(xs - disp).astype(int)
+    ok = np.isfinite(disp) & (xr >= 0)
+    return float(np.abs(left[ys[ok], xs[ok]].astype(int) - right[ys[ok], xr[ok]].astype(int)).mean())
+
+
+def test_histogram_difference_is_the_mean_level_shift(small_pair) -> None:
+    left = small_pair[0]
     assert histogram_difference(left, left) == 0.0
     shifted = np.clip(left.astype(int) + 20, 0, 255).astype(np.uint8)
-    assert abs(histogram_difference(left, shifted) - 20.0) < 1.0
+    assert abs(histogram_difference(left, shifted) - 20.0) < 1.5
 
 
-def test_similar_views_pass_through_bit_for_bit() -> None:
-    left = _view()
-    right = np.roll(left, -3, axis=1)  # the same scene seen shifted: no exposure difference
-    out, m = match_views(left, right)
-    assert out is right and not m.applied and m.difference < MIN_DIFFERENCE
-    assert m.record()["applied"] is False and m.record()["after_grey"] is None
+def test_quantile_lut_matches_shares_and_keeps_the_offset_beyond_the_samples() -> None:
+    src = np.arange(50, 201, dtype=np.uint8)
+    np.testing.assert_array_equal(quantile_lut(src, src), np.arange(256))
+    lut = quantile_lut(src, src + 10)
+    np.testing.assert_array_equal(lut[50:201], np.arange(60, 211))
+    np.testing.assert_array_equal(lut[:50], np.arange(10, 60))  # below the samples: the same +10, not level 60
+    np.testing.assert_array_equal(lut[201:], np.clip(np.arange(211, 266), 0, 255))
 
 
-def test_a_differently_exposed_right_view_is_brought_back_and_the_left_never_changes() -> None:
-    left = _view()
-    right = _exposed(np.roll(left, -3, axis=1), gain=1.5, gamma=0.7)
+def test_the_right_view_comes_closer_to_the_left_at_true_matches_and_the_left_never_changes(small_pair) -> None:
+    left, right, disp = small_pair  # the renderer's views already differ in exposure and noise
     keep = left.copy()
     out, m = match_views(left, right)
-    assert m.applied and m.difference >= MIN_DIFFERENCE and m.after < 0.1 * m.difference
+    assert m.applied and m.start == "as given" and m.points >= MIN_POINTS
+    assert _warp_error(left, out, disp) < 0.95 * _warp_error(left, right, disp)
     np.testing.assert_array_equal(left, keep)
-    # a monotone change of the same content is undone up to rounding
-    unclipped = right < 250
-    assert np.abs(out.astype(int) - np.roll(left, -3, axis=1).astype(int))[unclipped].mean() < 2.0
+    rec = m.record()
+    assert rec["applied"] is True and rec["points"] == m.points and f"{HIST_START:g} grey" in rec["rule"]
+
+
+def test_a_differently_exposed_right_view_is_brought_back(small_pair) -> None:
+    left, right, disp = small_pair
+    base = _warp_error(left, match_views(left, right)[0], disp)
+    for gain, gamma in ((1.5, 0.7), (0.6, 1.3)):
+        exposed = _exposed(right, gain, gamma)
+        out, m = match_views(left, exposed)
+        assert m.difference >= HIST_START and m.start == "histogram-matched" and m.applied
+        assert _warp_error(left, out, disp) < min(1.3 * base, 0.4 * _warp_error(left, exposed, disp))
     assert match_to(left[..., 0], right[..., 0]).shape == left.shape[:2]  # grey images too
+    assert match_views(left[..., 0], right[..., 0])[0].shape == left.shape[:2]
 
 
-def test_prepare_pair_matches_first_and_records_it() -> None:
-    left = _view()
-    right = _exposed(left, gain=0.6, gamma=1.3)
+def test_without_enough_correspondences_the_right_view_stays_as_it_is(small_pair) -> None:
+    flat = np.full((96, 160, 3), 100, np.uint8)
+    out, m = match_views(flat, flat)  # nothing to match on
+    assert out is flat and not m.applied and m.points < MIN_POINTS and m.record()["after_grey"] is None
+    left, right, _ = small_pair
+    tiny = right[:12, :20]
+    out, m = match_views(left[:12, :20], tiny)  # too small to search
+    assert out is tiny and not m.applied
+
+
+def test_prepare_pair_matches_first_and_records_it(small_pair) -> None:
+    left, right, _ = small_pair
+    right = _exposed(right, gain=0.6, gamma=1.3)
     meta: dict = {}
-    lo, ro = prepare_pair(left, right, meta, denoise=False)  # (these random views would count as very noisy)
+    lo, ro = prepare_pair(left, right, meta, denoise=False)
     assert meta["view_match"]["applied"] and not meta["exposure"]["applied"] and lo is left
-    assert histogram_difference(lo, ro) < 2.0
+    assert histogram_difference(lo, ro) < 0.2 * histogram_difference(left, right)
     off: dict = {}
-    _, r2 = prepare_pair(left, right, off, view_match=False)
-    assert "view_match" not in off and histogram_difference(left, r2) >= MIN_DIFFERENCE
+    _, r2 = prepare_pair(left, right, off, view_match=False, denoise=False)
+    assert "view_match" not in off and r2 is right
 
 
 def test_predictor_matches_for_the_network_only(small_pair) -> None:
@@ -67,6 +97,7 @@ def test_predictor_matches_for_the_network_only(small_pair) -> None:
     right = _exposed(right, gain=0.5, gamma=1.4)
     loaded = LoadedWeights(create_model("hybrid-sgbm", {"K": 2, "width": 8, "levels": 3}).eval(), "t", "", "t")
     got = Predictor(loaded=loaded).predict(left, right, max_disp=32)
-    assert got.meta["view_match"]["applied"] and got.meta["view_match"]["after_grey"] < 3.0
+    vm = got.meta["view_match"]
+    assert vm["applied"] and vm["after_grey"] < 0.2 * vm["difference_grey"]
     assert "view_match" not in Predictor(loaded=loaded, view_match=False).predict(left, right, max_disp=32).meta
     assert "view_match" not in Predictor("sgbm").predict(left, right, max_disp=32).meta

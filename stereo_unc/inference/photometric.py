@@ -1,12 +1,12 @@
 """The photometric steps every network predictor runs on a pair before its range pass, in one place.
 
-1. the right view's intensities matched to the left's when the two are exposed very differently
-   (stereo_unc.inference.view_match);
+1. the right view's intensities tone-mapped onto the left's at corresponding points, on every pair that has enough
+   of them (stereo_unc.inference.view_match);
 2. the exposure gain of under-exposed pairs (stereo_unc.inference.exposure);
 3. edge-preserving smoothing of very noisy pairs, on the gained views (stereo_unc.inference.denoise).
 
-Each leaves a normally exposed, normally noisy pair bit for bit as it is. SGBM, the plain comparator, never runs
-them. Training on real pairs (stereo_unc.training.data) and the early classical steps
+Steps 2 and 3 leave a normally exposed, normally noisy pair bit for bit as it is. SGBM, the plain comparator, never
+runs them. Training on real pairs (stereo_unc.training.data) and the early classical steps
 (stereo_unc.inference.early) call the same function, so they see what the predictor sees.
 """
 

@@ -64,7 +64,7 @@ class Predictor:
         """``loaded``: already loaded weights (e.g. a model being trained) instead of resolving ``weights``.
         ``exposure``: bring under-exposed pairs up by one common gain before a model sees them
         (stereo_unc.inference.exposure); ``denoise``: smooth very noisy pairs (stereo_unc.inference.denoise);
-        ``view_match``: match a very differently exposed right view to the left (stereo_unc.inference.view_match).
+        ``view_match``: tone-map the right view onto the left at corresponding points (stereo_unc.inference.view_match).
         None of them runs for SGBM, the plain comparator (stereo_unc.inference.photometric)."""
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"

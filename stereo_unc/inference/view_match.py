@@ -1,27 +1,32 @@
-"""Matching the right view's intensities to the left's when the two views are exposed very differently.
+"""Tone-mapping the right view onto the left's by the intensities of corresponding points.
 
-Why: two cameras with different gain, gamma or white balance (``--corrupt exposure``; auto-exposure rigs) break the
-brightness-constancy that SGBM's and the refinement's matching costs assume. Under ``exposure:5`` on the real-dev
-train scenes SGBM keeps few matches and the default's mean EPE rose from 1.67 to 11.4 px on KITTI.
+Why: two cameras never respond quite alike (gain, gamma, white balance, lens falloff; ``--corrupt exposure`` and
+auto-exposure rigs far more so), and SGBM's and the refinement's matching costs assume brightness constancy. On the
+real-dev train scenes SGBM on the pair as given has a mean EPE of 1.97 px on clean KITTI, and 1.72 px once the
+right view is tone-mapped this way; under ``exposure:5`` KITTI goes from 14.5 to 1.9 px.
 
 Rule (chosen on the real-dev train scenes only, then fixed; see the closing note of issue 21):
 
-- the difference between the views is the 1-D Wasserstein distance between their grey-level histograms
-  (``sum |CDF_left - CDF_right|`` over the 256 levels, in grey levels: the mean shift a monotone remapping has to
-  undo);
-- from :data:`MIN_DIFFERENCE` grey levels on, each colour channel of the right view is remapped by the lookup table
-  that carries its cumulative histogram onto the left view's (histogram specification); the left view, whose
-  frame every output is in, is never changed;
-- below it the pair passes bit for bit. Real pairs differ by 0.9-11.1 grey levels (all 48 real-dev scenes and both
-  fixtures; Middlebury's wide baseline shows the views different content), the suite's ``exposure:3`` by 4-28,
-  ``exposure:5`` by 8-65.
+1. the difference between the views is the 1-D Wasserstein distance between their grey-level histograms
+   (``sum |CDF_left - CDF_right|`` over the 256 levels, in grey levels); from :data:`HIST_START` grey levels on
+   the pass starts from the right view histogram-matched to the left (:func:`match_to`, histogram specification),
+   below it from the right view as given;
+2. correspondences: SGBM (the comparator's settings, which keep only left-right consistent matches) on both views
+   at :data:`SCALE` of their size, over :func:`search_levels` disparities; each valid left pixel and the right pixel
+   it matches give one pair of RGB values;
+3. each colour channel of the current right view is remapped by the lookup table that carries the cumulative
+   histogram of its values at the corresponding points onto that of the left's (quantile matching on the same
+   scene points: symmetric in the views' noise, and blind to content only one view shows, unlike matching whole
+   histograms); steps 2-3 run :data:`ITERATIONS` times, each on the view the previous one produced;
+4. with fewer than :data:`MIN_POINTS` correspondences a step keeps the view it started from.
 
-Choice (``python benchmarks/view_match_sweep.py``, rows in ``benchmarks/results/view_match_sweep_train.jsonl``): the
-default on the 36 train scenes clean and under exposure:1/3/5 (144 rows), matching from thresholds 0-20 and never.
-Matching every pair helps KITTI (clean 1.67 -> 1.57) but hurts Middlebury (clean 2.09 -> 2.42, its views differ by
-content, not exposure). Rule: no (kind, corruption) cell more than 1 % worse than never matching, then the fewest
-rows more than 10 % worse than SGBM: 12 grey levels (3 rows against 4; exposure:5 KITTI 11.43 -> 1.74, Middlebury
-6.97 -> 2.67; no clean train pair is touched).
+The left view, whose frame every output is in, is never changed.
+
+Choice (SGBM's EPE on the 36 train scenes clean and under exposure:1/3/5; ``python benchmarks/view_match_sweep.py``):
+whole-histogram matching alone (the rule before, from 12 grey levels) hurts clean Middlebury pairs whose views show
+different content (2.48 -> 3.05 px when applied to all); point quantile matching from the view as given helps every
+cell but fails where SGBM finds few true matches on the pair as given (Flowerpots exposure:5: 28.4 px raw,
+6.5 matched, 2.9 with whole histograms), hence the histogram-matched start for very different views.
 """
 
 from __future__ import annotations
@@ -31,31 +36,51 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-#: histogram difference (grey levels) from which the right view is matched to the left
-MIN_DIFFERENCE = 12.0
+from stereo_unc.inference.sgbm import num_disparities, sgbm_raw
+
+#: histogram difference (grey levels) from which the pass starts from the histogram-matched right view
+HIST_START = 30.0
+#: working scale of the correspondence search
+SCALE = 0.5
+#: tone-mapping steps (each a correspondence search and a remapping)
+ITERATIONS = 2
+#: fewer corresponding points than this and a step changes nothing
+MIN_POINTS = 500
+#: the search covers this fraction of the working width (at most :data:`MAX_LEVELS` disparities)
+WIDTH_FRACTION = 0.3
+MAX_LEVELS = 256
 
 
 @dataclass(frozen=True)
 class ViewMatch:
-    """The views' histogram difference before (and after) matching, grey levels, and whether it was applied."""
+    """The views' histogram difference before and after, grey levels, whether the right view changed, how the
+    pass started and how many corresponding points its last step used."""
 
     difference: float
     applied: bool
     after: float | None = None
+    start: str = "as given"
+    points: int = 0
 
-    def record(self) -> dict[str, float | bool | str | None]:
+    def record(self) -> dict[str, float | bool | str | int | None]:
         return {"applied": self.applied, "difference_grey": round(self.difference, 2),
-                "after_grey": None if self.after is None else round(self.after, 2),
-                "rule": f"right view's channels histogram-matched to the left's when the grey histograms differ by "
-                        f">= {MIN_DIFFERENCE:g} grey levels (Wasserstein-1)"}
+                "after_grey": None if self.after is None else round(self.after, 2), "start": self.start,
+                "points": self.points,
+                "rule": f"right view tone-mapped onto the left by quantile matching at SGBM correspondences "
+                        f"({ITERATIONS} steps at scale {SCALE:g}), starting from the histogram-matched view when the "
+                        f"grey histograms differ by >= {HIST_START:g} grey levels (Wasserstein-1)"}
 
 
-def _cdf(channel: np.ndarray) -> np.ndarray:
-    return np.bincount(channel.ravel(), minlength=256).cumsum() / channel.size
+def _cdf(values: np.ndarray) -> np.ndarray:
+    return np.bincount(values.ravel(), minlength=256).cumsum() / max(1, values.size)
 
 
 def _grey(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+
+
+def _channels(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 3 else img[..., None]
 
 
 def histogram_difference(left: np.ndarray, right: np.ndarray) -> float:
@@ -63,22 +88,69 @@ def histogram_difference(left: np.ndarray, right: np.ndarray) -> float:
     return float(np.abs(_cdf(_grey(left)) - _cdf(_grey(right))).sum())
 
 
+def quantile_lut(src: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """The uint8 lookup table [256] that sends a level of cumulative share p among the values ``src`` to the first
+    level whose cumulative share among ``ref`` is >= p (histogram specification). Levels below the lowest (above the
+    highest) value of ``src`` keep the offset of that value rather than collapsing onto one level."""
+    lut = np.searchsorted(_cdf(ref), _cdf(src), side="left").astype(np.int64)
+    if src.size:
+        lo, hi = int(src.min()), int(src.max())
+        lut[:lo] = np.arange(lo) + (lut[lo] - lo)
+        lut[hi + 1:] = np.arange(hi + 1, 256) + (lut[hi] - hi)
+    return np.clip(lut, 0, 255).astype(np.uint8)
+
+
+def _remap(img: np.ndarray, luts: list[np.ndarray]) -> np.ndarray:
+    x = _channels(img)
+    out = np.empty_like(x)
+    for c, lut in enumerate(luts):
+        out[..., c] = lut[x[..., c]]
+    return out.reshape(img.shape)
+
+
 def match_to(src: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """``src`` (uint8, H x W x C or H x W) with each channel remapped so that its histogram follows ``ref``'s: the
-    lookup table sends a level of cumulative share p to the first level of ``ref`` whose cumulative share is >= p."""
-    if src.ndim == 2:
-        return match_to(src[..., None], ref[..., None])[..., 0]
-    out = np.empty_like(src)
-    for c in range(src.shape[2]):
-        lut = np.clip(np.searchsorted(_cdf(ref[..., c]), _cdf(src[..., c]), side="left"), 0, 255).astype(np.uint8)
-        out[..., c] = lut[src[..., c]]
-    return out
+    """``src`` (uint8, H x W x C or H x W) with each channel remapped so that its whole histogram follows
+    ``ref``'s (:func:`quantile_lut`)."""
+    s, r = _channels(src), _channels(ref)
+    return _remap(src, [quantile_lut(s[..., c], r[..., c]) for c in range(s.shape[2])])
 
 
-def match_views(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, ViewMatch]:
-    """The right view matched to the left (the rule of the module docstring), or itself, and what was decided."""
+def search_levels(width: int) -> int:
+    """Disparities the correspondence search covers at a working width: :data:`WIDTH_FRACTION` of it rounded up
+    to a multiple of 16, at most :data:`MAX_LEVELS`, below the width (0: too narrow to search)."""
+    nd = min(num_disparities(int(WIDTH_FRACTION * width)), MAX_LEVELS)
+    return min(nd, (width - 1) // 16 * 16)
+
+
+def correspondences(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The values [N, C] of the left view and of the right view at the points SGBM matches consistently, both
+    views resized to :data:`SCALE` (area averaging)."""
+    ls = _channels(cv2.resize(left, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_AREA))
+    rs = _channels(cv2.resize(right, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_AREA))
+    nd = search_levels(ls.shape[1])
+    if nd < 16 or min(ls.shape[:2]) < 8:
+        return ls[:0].reshape(0, ls.shape[2]), rs[:0].reshape(0, rs.shape[2])
+    rgb = (lambda x: x) if ls.shape[2] == 3 else (lambda x: np.repeat(x, 3, axis=2))
+    disp = sgbm_raw(np.ascontiguousarray(rgb(ls)), np.ascontiguousarray(rgb(rs)), nd)
+    ys, xs = np.nonzero(np.isfinite(disp))
+    xr = np.round(xs - disp[ys, xs]).astype(np.int64)
+    keep = xr >= 0
+    return ls[ys[keep], xs[keep]], rs[ys[keep], xr[keep]]
+
+
+def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_START) -> tuple[np.ndarray, ViewMatch]:
+    """The right view tone-mapped onto the left (the rule of the module docstring; ``hist_start`` in place of
+    :data:`HIST_START` for sweeps) and what was done."""
     diff = histogram_difference(left, right)
-    if diff < MIN_DIFFERENCE:
-        return right, ViewMatch(diff, False)
-    matched = match_to(right, left)
-    return matched, ViewMatch(diff, True, histogram_difference(left, matched))
+    start = "histogram-matched" if diff >= hist_start else "as given"
+    cur = match_to(right, left) if diff >= hist_start else right
+    points = 0
+    for _ in range(ITERATIONS):
+        lv, rv = correspondences(left, cur)
+        points = len(lv)
+        if points < MIN_POINTS:
+            break
+        cur = _remap(cur, [quantile_lut(rv[:, c], lv[:, c]) for c in range(lv.shape[1])])
+    if cur is right:
+        return right, ViewMatch(diff, False, None, start, points)
+    return cur, ViewMatch(diff, True, histogram_difference(left, cur), start, points)
