@@ -4,15 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 
+from stereo_unc.inference.denoise import noise_sigma
+from stereo_unc.inference.exposure import exposure_gain
 from stereo_unc.inference.photometric import prepare_pair
 from stereo_unc.inference.view_match import (
     HIST_START,
+    MIN_DIFFERENCE,
     MIN_POINTS,
     histogram_difference,
     match_to,
     match_views,
+    pair_noise,
     quantile_lut,
 )
+
+#: every pair gets the tone mapping (the synthetic pairs are noisier than the shipped band)
+ANY = (0.0, float("inf"))
 
 
 def _exposed(img: np.ndarray, gain: float, gamma: float) -> np.ndarray:
@@ -46,8 +53,8 @@ def test_quantile_lut_matches_shares_and_keeps_the_offset_beyond_the_samples() -
 def test_the_right_view_comes_closer_to_the_left_at_true_matches_and_the_left_never_changes(small_pair) -> None:
     left, right, disp = small_pair  # the renderer's views already differ in exposure and noise
     keep = left.copy()
-    out, m = match_views(left, right)
-    assert m.applied and m.start == "as given" and m.points >= MIN_POINTS
+    out, m = match_views(left, right, noise_band=ANY)
+    assert m.applied and m.method == "points" and m.start == "as given" and m.points >= MIN_POINTS
     assert _warp_error(left, out, disp) < 0.95 * _warp_error(left, right, disp)
     np.testing.assert_array_equal(left, keep)
     rec = m.record()
@@ -56,24 +63,44 @@ def test_the_right_view_comes_closer_to_the_left_at_true_matches_and_the_left_ne
 
 def test_a_differently_exposed_right_view_is_brought_back(small_pair) -> None:
     left, right, disp = small_pair
-    base = _warp_error(left, match_views(left, right)[0], disp)
+    base = _warp_error(left, match_views(left, right, noise_band=ANY)[0], disp)
     for gain, gamma in ((1.5, 0.7), (0.6, 1.3)):
         exposed = _exposed(right, gain, gamma)
-        out, m = match_views(left, exposed)
+        out, m = match_views(left, exposed, noise_band=ANY)
         assert m.difference >= HIST_START and m.start == "histogram-matched" and m.applied
         assert _warp_error(left, out, disp) < min(1.3 * base, 0.4 * _warp_error(left, exposed, disp))
     assert match_to(left[..., 0], right[..., 0]).shape == left.shape[:2]  # grey images too
-    assert match_views(left[..., 0], right[..., 0])[0].shape == left.shape[:2]
+    assert match_views(left[..., 0], right[..., 0], noise_band=ANY)[0].shape == left.shape[:2]
 
 
 def test_without_enough_correspondences_the_right_view_stays_as_it_is(small_pair) -> None:
     flat = np.full((96, 160, 3), 100, np.uint8)
-    out, m = match_views(flat, flat)  # nothing to match on
+    out, m = match_views(flat, flat, noise_band=ANY)  # nothing to match on
     assert out is flat and not m.applied and m.points < MIN_POINTS and m.record()["after_grey"] is None
     left, right, _ = small_pair
     tiny = right[:12, :20]
-    out, m = match_views(left[:12, :20], tiny)  # too small to search
+    out, m = match_views(left[:12, :20], tiny, noise_band=ANY)  # too small to search
     assert out is tiny and not m.applied
+
+
+def test_pairs_outside_the_noise_band_keep_the_rule_before(small_pair) -> None:
+    left, right, _ = small_pair
+    noise = pair_noise(left, right)
+    assert noise == noise_sigma(left) > 0
+    dark = (left // 4, right // 4)  # the exposure gain multiplies the noise the later steps will see
+    gain = exposure_gain(*dark).gain
+    assert gain > 2 and pair_noise(*dark) == noise_sigma(dark[0]) * gain
+    # inside the band: tone-mapped; outside: passed as it is (the views differ by < MIN_DIFFERENCE) ...
+    inside, m_in = match_views(left, right, noise_band=(0.0, 2 * noise))
+    outside, m_out = match_views(left, right, noise_band=(0.0, noise / 2))
+    assert m_in.method == "points" and m_in.applied and m_out.method == "histogram" and not m_out.applied
+    assert outside is right and m_out.noise == noise and histogram_difference(left, right) < MIN_DIFFERENCE
+    # ... or histogram-matched whole when they differ by more
+    exposed = _exposed(right, 0.6, 1.3)
+    out, m = match_views(left, exposed, noise_band=(0.0, noise / 2))
+    assert m.method == "histogram" and m.applied and m.points == 0
+    np.testing.assert_array_equal(out, match_to(exposed, left))
+    assert m.record()["method"] == "histogram" and m.record()["noise_grey"] == round(noise, 3)
 
 
 def test_prepare_pair_matches_first_and_records_it(small_pair) -> None:

@@ -7,6 +7,13 @@ right view is tone-mapped this way; under ``exposure:5`` KITTI goes from 14.5 to
 
 Rule (chosen on the real-dev train scenes only, then fixed; see the closing note of issue 21):
 
+0. only pairs whose noise is that of a normal sharp exposure get the tone mapping below: the left view's noise sigma
+   (stereo_unc.inference.denoise.noise_sigma) times the exposure gain the pair will get
+   (stereo_unc.inference.exposure) in [:data:`MIN_NOISE`, :data:`MAX_NOISE`) grey levels (every KITTI train pair,
+   8 of 12 Middlebury ones). Blurred (below), dark or noisy pairs (above) keep the rule before 2026-12-21: the whole
+   right view histogram-matched to the left (:func:`match_to`) from :data:`MIN_DIFFERENCE` grey levels on, else as
+   given; on the train scenes the tone mapping made the model worse on such Middlebury pairs (blur:5 +2.5 %,
+   dark:1 +2.3 %, noise:5 +4.1 %);
 1. the difference between the views is the 1-D Wasserstein distance between their grey-level histograms
    (``sum |CDF_left - CDF_right|`` over the 256 levels, in grey levels); from :data:`HIST_START` grey levels on
    the pass starts from the right view histogram-matched to the left (:func:`match_to`, histogram specification),
@@ -22,7 +29,9 @@ Rule (chosen on the real-dev train scenes only, then fixed; see the closing note
 
 The left view, whose frame every output is in, is never changed.
 
-Choice (SGBM's EPE on the 36 train scenes clean and under exposure:1/3/5; ``python benchmarks/view_match_sweep.py``):
+Choice (SGBM's and the default's EPE on the 36 train scenes clean and under exposure:1/3/5, on 18 of them under
+dark:1/3/5, noise:3/5 and blur:5; ``python benchmarks/view_match_sweep.py``, rows in
+``benchmarks/results/view_match_sweep_points_train*.jsonl``):
 whole-histogram matching alone (the rule before, from 12 grey levels) hurts clean Middlebury pairs whose views show
 different content (2.48 -> 3.05 px when applied to all); point quantile matching from the view as given helps every
 cell but fails where SGBM finds few true matches on the pair as given (Flowerpots exposure:5: 28.4 px raw,
@@ -36,10 +45,17 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from stereo_unc.inference.denoise import noise_sigma
+from stereo_unc.inference.exposure import exposure_gain
 from stereo_unc.inference.sgbm import num_disparities, sgbm_raw
 
 #: histogram difference (grey levels) from which the pass starts from the histogram-matched right view
 HIST_START = 30.0
+#: the tone mapping runs for pairs whose noise after the exposure gain is in [MIN_NOISE, MAX_NOISE) grey levels
+MIN_NOISE = 0.4
+MAX_NOISE = 2.0
+#: other pairs: whole-histogram matching from this difference (grey levels), else the view as given
+MIN_DIFFERENCE = 12.0
 #: working scale of the correspondence search
 SCALE = 0.5
 #: tone-mapping steps (each a correspondence search and a remapping)
@@ -61,14 +77,18 @@ class ViewMatch:
     after: float | None = None
     start: str = "as given"
     points: int = 0
+    noise: float = 0.0
+    method: str = "points"
 
     def record(self) -> dict[str, float | bool | str | int | None]:
-        return {"applied": self.applied, "difference_grey": round(self.difference, 2),
+        return {"applied": self.applied, "method": self.method, "difference_grey": round(self.difference, 2),
                 "after_grey": None if self.after is None else round(self.after, 2), "start": self.start,
-                "points": self.points,
-                "rule": f"right view tone-mapped onto the left by quantile matching at SGBM correspondences "
+                "points": self.points, "noise_grey": round(self.noise, 3),
+                "rule": f"when the noise after the exposure gain is in [{MIN_NOISE:g}, {MAX_NOISE:g}) grey levels: "
+                        f"right view tone-mapped onto the left by quantile matching at SGBM correspondences "
                         f"({ITERATIONS} steps at scale {SCALE:g}), starting from the histogram-matched view when the "
-                        f"grey histograms differ by >= {HIST_START:g} grey levels (Wasserstein-1)"}
+                        f"grey histograms differ by >= {HIST_START:g} grey levels (Wasserstein-1); otherwise the "
+                        f"right view histogram-matched from {MIN_DIFFERENCE:g} grey levels"}
 
 
 def _cdf(values: np.ndarray) -> np.ndarray:
@@ -138,10 +158,26 @@ def correspondences(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np
     return ls[ys[keep], xs[keep]], rs[ys[keep], xr[keep]]
 
 
-def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_START) -> tuple[np.ndarray, ViewMatch]:
-    """The right view tone-mapped onto the left (the rule of the module docstring; ``hist_start`` in place of
-    :data:`HIST_START` for sweeps) and what was done."""
+def pair_noise(left: np.ndarray, right: np.ndarray) -> float:
+    """The noise the predictor's later steps will see, grey levels: the left view's noise sigma times the exposure
+    gain of the pair (stereo_unc.inference.denoise, stereo_unc.inference.exposure)."""
+    rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
+    rgb_r = right if right.ndim == 3 else np.repeat(right[..., None], 3, axis=2)
+    return noise_sigma(left) * exposure_gain(rgb, rgb_r).gain
+
+
+def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_START,
+                noise_band: tuple[float, float] = (MIN_NOISE, MAX_NOISE)) -> tuple[np.ndarray, ViewMatch]:
+    """The right view tone-mapped onto the left (the rule of the module docstring; ``hist_start`` and
+    ``noise_band`` in place of :data:`HIST_START` and [:data:`MIN_NOISE`, :data:`MAX_NOISE`) for sweeps) and what
+    was done."""
     diff = histogram_difference(left, right)
+    noise = pair_noise(left, right)
+    if not noise_band[0] <= noise < noise_band[1]:
+        if diff < MIN_DIFFERENCE:
+            return right, ViewMatch(diff, False, None, "as given", 0, noise, "histogram")
+        matched = match_to(right, left)
+        return matched, ViewMatch(diff, True, histogram_difference(left, matched), "as given", 0, noise, "histogram")
     start = "histogram-matched" if diff >= hist_start else "as given"
     cur = match_to(right, left) if diff >= hist_start else right
     points = 0
@@ -152,5 +188,5 @@ def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_ST
             break
         cur = _remap(cur, [quantile_lut(rv[:, c], lv[:, c]) for c in range(lv.shape[1])])
     if cur is right:
-        return right, ViewMatch(diff, False, None, start, points)
-    return cur, ViewMatch(diff, True, histogram_difference(left, cur), start, points)
+        return right, ViewMatch(diff, False, None, start, points, noise)
+    return cur, ViewMatch(diff, True, histogram_difference(left, cur), start, points, noise)
