@@ -40,7 +40,7 @@ def sweep(a: argparse.Namespace) -> None:
 
     from stereo_unc.evaluation.corrupt import parse_corruptions
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.inference.view_match import histogram_difference, match_to, match_views, pair_noise
+    from stereo_unc.inference.view_match import HIST_START, histogram_difference, match_to, match_views, pair_noise
 
     sgbm, model = Predictor("sgbm", threads=a.threads), Predictor("default", threads=a.threads, view_match=False)
     with row_writer(a.out, a.overwrite) as write:
@@ -51,7 +51,8 @@ def sweep(a: argparse.Namespace) -> None:
                 lc, rc = (left, right) if c is None else c.apply(left, right, f"{s.kind}/{s.name}")
                 w1 = histogram_difference(lc, rc)
                 views = {"none": rc, "hist": match_to(rc, lc), "points": match_views(lc, rc, float("inf"), ANY)[0],
-                         "points_hist": match_views(lc, rc, 0.0, ANY)[0]}
+                         "points_hist": match_views(lc, rc, 0.0, ANY, choose=False)[0],
+                         "points_chosen": match_views(lc, rc, HIST_START, ANY)[0]}
                 row = {"name": s.name, "kind": s.kind, "cond": "clean" if c is None else c.label,
                        "noise": pair_noise(lc, rc)}
                 if a.noise_only:
@@ -60,16 +61,20 @@ def sweep(a: argparse.Namespace) -> None:
                 row["w1"] = w1
                 for k, rv in views.items():
                     row[f"sgbm_{k}"] = epe(sgbm.predict(lc, rv, max_disp=md), gt)
+                    if k == "points_chosen" and w1 < HIST_START:
+                        continue  # the same view as "points"
                     if k in ("none", "points") or w1 >= BEFORE:
                         row[f"model_{k}"] = epe(model.predict(lc, rv, max_disp=md), gt)
                 write(row)
 
 
-def _rules(thresholds: list[float], bands: list[tuple[float, float]]) -> dict[str, Callable[[dict, str], float]]:
+def _rules(thresholds: list[float], bands: list[tuple[float, float]],
+           chosen: bool) -> dict[str, Callable[[dict, str], float]]:
     """Each rule's EPE of a row for SGBM or the model (``m``): none, the rule before, tone-mapping from the
     histogram-matched view from T grey levels on, and (at the package's HIST_START) tone-mapping only for pairs whose
-    noise after the exposure gain is in a band [lo, hi) of grey levels (the rule before for the others)."""
-    from stereo_unc.inference.view_match import HIST_START
+    noise after the exposure gain is in a band [lo, hi) of grey levels (the rule before for the others); with
+    ``chosen`` (rows have ``points_chosen``) the shipped rule: the package's band and choice of start."""
+    from stereo_unc.inference.view_match import HIST_START, MAX_NOISE, MIN_NOISE
 
     def before(r: dict, m: str) -> float:
         return r[f"{m}_hist"] if r["w1"] >= BEFORE else r[f"{m}_none"]
@@ -80,16 +85,29 @@ def _rules(thresholds: list[float], bands: list[tuple[float, float]]) -> dict[st
     def gated(lo: float, hi: float) -> Callable[[dict, str], float]:
         return lambda r, m: points(HIST_START)(r, m) if lo <= r["noise"] < hi else before(r, m)
 
+    def shipped(r: dict, m: str) -> float:  # the band, and the start chosen by the count of consistent matches
+        if not MIN_NOISE <= r["noise"] < MAX_NOISE:
+            return before(r, m)
+        return r[f"{m}_points_chosen"] if r["w1"] >= HIST_START else r[f"{m}_points"]
+
     rules: dict[str, Callable[[dict, str], float]] = {"none": lambda r, m: r[f"{m}_none"], "before": before}
     rules.update({f"T {t:g}": points(t) for t in thresholds})
     rules.update({f"noise {lo:g}-{hi:g}": gated(lo, hi) for lo, hi in bands})
+    if chosen:
+        rules["shipped"] = shipped
     return rules
+
+
+def _hist_start() -> float:
+    from stereo_unc.inference.view_match import HIST_START
+
+    return HIST_START
 
 
 def summarise(paths: list[str], thresholds: list[float], bands: list[tuple[float, float]] | None = None) -> str:
     rows = [r for r in load_rows(paths) if "sgbm_none" in r]
     cells = sorted({(r["kind"], r["cond"]) for r in rows})
-    rules = _rules(thresholds, bands or [])
+    rules = _rules(thresholds, bands or [], all("model_points_chosen" in r for r in rows if r["w1"] >= _hist_start()))
     out = [f"{len(rows)} rows; cells: " + " ".join(f"{k}/{c}" for k, c in cells)]
     for m in ("sgbm", "model"):
         out.append(f"{m} EPE per cell; rows > 1.1x SGBM on the pair as given; cells > 1 % worse than the rule before")

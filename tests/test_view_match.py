@@ -11,6 +11,7 @@ from stereo_unc.inference.view_match import (
     HIST_START,
     MIN_DIFFERENCE,
     MIN_POINTS,
+    correspondences,
     histogram_difference,
     match_to,
     match_views,
@@ -67,10 +68,25 @@ def test_a_differently_exposed_right_view_is_brought_back(small_pair) -> None:
     for gain, gamma in ((1.5, 0.7), (0.6, 1.3)):
         exposed = _exposed(right, gain, gamma)
         out, m = match_views(left, exposed, noise_band=ANY)
-        assert m.difference >= HIST_START and m.start == "histogram-matched" and m.applied
+        assert m.difference >= HIST_START and m.applied
         assert _warp_error(left, out, disp) < min(1.3 * base, 0.4 * _warp_error(left, exposed, disp))
     assert match_to(left[..., 0], right[..., 0]).shape == left.shape[:2]  # grey images too
     assert match_views(left[..., 0], right[..., 0], noise_band=ANY)[0].shape == left.shape[:2]
+
+
+def test_very_different_views_keep_the_start_with_more_consistent_matches(small_pair) -> None:
+    left, right, _ = small_pair
+    for gain, gamma in ((1.5, 0.7), (0.6, 1.3), (0.4, 1.0)):
+        exposed = _exposed(right, gain, gamma)
+        given, _ = match_views(left, exposed, float("inf"), ANY)
+        hist, mh = match_views(left, exposed, 0.0, ANY, choose=False)
+        assert mh.start == "histogram-matched"
+        n_given, n_hist = len(correspondences(left, given)[0]), len(correspondences(left, hist)[0])
+        out, m = match_views(left, exposed, noise_band=ANY)
+        want = hist if n_hist > n_given else given
+        np.testing.assert_array_equal(out, want)
+        assert m.start == ("histogram-matched" if n_hist > n_given else "as given")
+        assert m.points == (n_hist if n_hist > n_given else n_given)
 
 
 def test_without_enough_correspondences_the_right_view_stays_as_it_is(small_pair) -> None:

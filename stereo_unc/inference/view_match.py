@@ -15,9 +15,9 @@ Rule (chosen on the real-dev train scenes only, then fixed; see the closing note
    given; on the train scenes the tone mapping made the model worse on such Middlebury pairs (blur:5 +2.5 %,
    dark:1 +2.3 %, noise:5 +4.1 %);
 1. the difference between the views is the 1-D Wasserstein distance between their grey-level histograms
-   (``sum |CDF_left - CDF_right|`` over the 256 levels, in grey levels); from :data:`HIST_START` grey levels on
-   the pass starts from the right view histogram-matched to the left (:func:`match_to`, histogram specification),
-   below it from the right view as given;
+   (``sum |CDF_left - CDF_right|`` over the 256 levels, in grey levels); below :data:`HIST_START` grey levels the
+   pass starts from the right view as given, from it on see 5 (the right view histogram-matched to the left,
+   :func:`match_to`, histogram specification, is the other start);
 2. correspondences: SGBM (the comparator's settings, which keep only left-right consistent matches) on both views
    at :data:`SCALE` of their size, over :func:`search_levels` disparities; each valid left pixel and the right pixel
    it matches give one pair of RGB values;
@@ -25,7 +25,13 @@ Rule (chosen on the real-dev train scenes only, then fixed; see the closing note
    histogram of its values at the corresponding points onto that of the left's (quantile matching on the same
    scene points: symmetric in the views' noise, and blind to content only one view shows, unlike matching whole
    histograms); steps 2-3 run :data:`ITERATIONS` times, each on the view the previous one produced;
-4. with fewer than :data:`MIN_POINTS` correspondences a step keeps the view it started from.
+4. with fewer than :data:`MIN_POINTS` correspondences a step keeps the view it started from;
+5. from :data:`HIST_START` on, both starts (the view as given and the histogram-matched view) are tone-mapped and the
+   result on which SGBM finds more left-right consistent matches is kept (the histogram-matched start only when
+   strictly more). Added after the validation run of 2026-12-21, where the histogram-matched start alone took the
+   textureless Plastic at exposure:5 to 8.05 px (SGBM 4.85; 5.77 from the view as given); on the 17 train pairs
+   with a difference >= 30 it keeps the histogram-matched start on 13 and changes the other 4 by -0.047 to +0.025 px
+   (model EPE, ``benchmarks/results/view_match_sweep_points_train_chosen.jsonl``).
 
 The left view, whose frame every output is in, is never changed.
 
@@ -34,8 +40,10 @@ dark:1/3/5, noise:3/5 and blur:5; ``python benchmarks/view_match_sweep.py``, row
 ``benchmarks/results/view_match_sweep_points_train*.jsonl``):
 whole-histogram matching alone (the rule before, from 12 grey levels) hurts clean Middlebury pairs whose views show
 different content (2.48 -> 3.05 px when applied to all); point quantile matching from the view as given helps every
-cell but fails where SGBM finds few true matches on the pair as given (Flowerpots exposure:5: 28.4 px raw,
-6.5 matched, 2.9 with whole histograms), hence the histogram-matched start for very different views.
+cell but fails where SGBM finds few true matches on the pair as given (Flowerpots exposure:5, SGBM: 28.4 px raw,
+6.15 tone-mapped from the view as given, 2.86 with whole histograms, 2.43 tone-mapped from those), hence the
+histogram-matched start for very different views; the start threshold (20-40 alike) and the noise band
+(``--bands``) were read off ``benchmarks/results/view_match_sweep_points_train.txt``.
 """
 
 from __future__ import annotations
@@ -49,7 +57,7 @@ from stereo_unc.inference.denoise import noise_sigma
 from stereo_unc.inference.exposure import exposure_gain
 from stereo_unc.inference.sgbm import num_disparities, sgbm_raw
 
-#: histogram difference (grey levels) from which the pass starts from the histogram-matched right view
+#: histogram difference (grey levels) from which the histogram-matched right view is a second start (step 5)
 HIST_START = 30.0
 #: the tone mapping runs for pairs whose noise after the exposure gain is in [MIN_NOISE, MAX_NOISE) grey levels
 MIN_NOISE = 0.4
@@ -166,11 +174,25 @@ def pair_noise(left: np.ndarray, right: np.ndarray) -> float:
     return noise_sigma(left) * exposure_gain(rgb, rgb_r).gain
 
 
+def _tone_map(left: np.ndarray, view: np.ndarray) -> tuple[np.ndarray, int]:
+    """:data:`ITERATIONS` quantile-matching steps of ``view`` onto ``left`` (steps 2-4 of the module docstring)
+    and the number of corresponding points the last step used."""
+    points = 0
+    for _ in range(ITERATIONS):
+        lv, rv = correspondences(left, view)
+        points = len(lv)
+        if points < MIN_POINTS:
+            break
+        view = _remap(view, [quantile_lut(rv[:, c], lv[:, c]) for c in range(lv.shape[1])])
+    return view, points
+
+
 def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_START,
-                noise_band: tuple[float, float] = (MIN_NOISE, MAX_NOISE)) -> tuple[np.ndarray, ViewMatch]:
-    """The right view tone-mapped onto the left (the rule of the module docstring; ``hist_start`` and
-    ``noise_band`` in place of :data:`HIST_START` and [:data:`MIN_NOISE`, :data:`MAX_NOISE`) for sweeps) and what
-    was done."""
+                noise_band: tuple[float, float] = (MIN_NOISE, MAX_NOISE),
+                choose: bool = True) -> tuple[np.ndarray, ViewMatch]:
+    """The right view tone-mapped onto the left (the rule of the module docstring) and what was done.
+    ``hist_start``, ``noise_band`` and ``choose`` (False: from ``hist_start`` on only the histogram-matched start)
+    stand in for :data:`HIST_START`, [:data:`MIN_NOISE`, :data:`MAX_NOISE`) and step 5 in sweeps."""
     diff = histogram_difference(left, right)
     noise = pair_noise(left, right)
     if not noise_band[0] <= noise < noise_band[1]:
@@ -178,15 +200,17 @@ def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_ST
             return right, ViewMatch(diff, False, None, "as given", 0, noise, "histogram")
         matched = match_to(right, left)
         return matched, ViewMatch(diff, True, histogram_difference(left, matched), "as given", 0, noise, "histogram")
-    start = "histogram-matched" if diff >= hist_start else "as given"
-    cur = match_to(right, left) if diff >= hist_start else right
-    points = 0
-    for _ in range(ITERATIONS):
-        lv, rv = correspondences(left, cur)
-        points = len(lv)
-        if points < MIN_POINTS:
-            break
-        cur = _remap(cur, [quantile_lut(rv[:, c], lv[:, c]) for c in range(lv.shape[1])])
+    if diff < hist_start:
+        cur, points = _tone_map(left, right)
+        start = "as given"
+    elif not choose:
+        cur, points = _tone_map(left, match_to(right, left))
+        start = "histogram-matched"
+    else:
+        given, _ = _tone_map(left, right)
+        hist, _ = _tone_map(left, match_to(right, left))
+        n_given, n_hist = len(correspondences(left, given)[0]), len(correspondences(left, hist)[0])
+        cur, points, start = (hist, n_hist, "histogram-matched") if n_hist > n_given else (given, n_given, "as given")
     if cur is right:
         return right, ViewMatch(diff, False, None, start, points, noise)
     return cur, ViewMatch(diff, True, histogram_difference(left, cur), start, points, noise)
