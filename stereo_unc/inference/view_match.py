@@ -77,8 +77,9 @@ MAX_LEVELS = 256
 
 @dataclass(frozen=True)
 class ViewMatch:
-    """The views' histogram difference before and after, grey levels, whether the right view changed, how the
-    pass started and how many corresponding points its last step used."""
+    """The views' histogram difference before and after, grey levels, whether the right view changed, the method
+    ("points": the tone mapping; "histogram": the rule for pairs outside the noise band), the start kept, the
+    corresponding points (of its last step; with two starts, of the kept result), and the pair's noise."""
 
     difference: float
     applied: bool
@@ -94,9 +95,10 @@ class ViewMatch:
                 "points": self.points, "noise_grey": round(self.noise, 3),
                 "rule": f"when the noise after the exposure gain is in [{MIN_NOISE:g}, {MAX_NOISE:g}) grey levels: "
                         f"right view tone-mapped onto the left by quantile matching at SGBM correspondences "
-                        f"({ITERATIONS} steps at scale {SCALE:g}), starting from the histogram-matched view when the "
-                        f"grey histograms differ by >= {HIST_START:g} grey levels (Wasserstein-1); otherwise the "
-                        f"right view histogram-matched from {MIN_DIFFERENCE:g} grey levels"}
+                        f"({ITERATIONS} steps at scale {SCALE:g}); when the grey histograms differ by >= "
+                        f"{HIST_START:g} grey levels (Wasserstein-1) also from the histogram-matched view, keeping "
+                        f"the result with more consistent SGBM matches; otherwise the right view histogram-matched "
+                        f"from {MIN_DIFFERENCE:g} grey levels"}
 
 
 def _cdf(values: np.ndarray) -> np.ndarray:
