@@ -49,20 +49,18 @@ def sweep(a: argparse.Namespace) -> None:
             md = 192 if s.kind == "kitti" else None
             for c in [None, *parse_corruptions(a.corrupt)]:
                 lc, rc = (left, right) if c is None else c.apply(left, right, f"{s.kind}/{s.name}")
-                w1 = histogram_difference(lc, rc)
-                views = {"none": rc, "hist": match_to(rc, lc), "points": match_views(lc, rc, float("inf"), ANY)[0],
-                         "points_hist": match_views(lc, rc, 0.0, ANY, choose=False)[0],
-                         "points_chosen": match_views(lc, rc, HIST_START, ANY)[0]}
                 row = {"name": s.name, "kind": s.kind, "cond": "clean" if c is None else c.label,
                        "noise": pair_noise(lc, rc)}
                 if a.noise_only:
                     write(row)
                     continue
-                row["w1"] = w1
+                w1 = row["w1"] = histogram_difference(lc, rc)
+                views = {"none": rc, "hist": match_to(rc, lc), "points": match_views(lc, rc, float("inf"), ANY)[0],
+                         "points_hist": match_views(lc, rc, 0.0, ANY, choose=False)[0]}
+                if w1 >= HIST_START:  # below it the same view as "points"
+                    views["points_chosen"] = match_views(lc, rc, HIST_START, ANY)[0]
                 for k, rv in views.items():
                     row[f"sgbm_{k}"] = epe(sgbm.predict(lc, rv, max_disp=md), gt)
-                    if k == "points_chosen" and w1 < HIST_START:
-                        continue  # the same view as "points"
                     if k in ("none", "points") or w1 >= BEFORE:
                         row[f"model_{k}"] = epe(model.predict(lc, rv, max_disp=md), gt)
                 write(row)
@@ -98,16 +96,12 @@ def _rules(thresholds: list[float], bands: list[tuple[float, float]],
     return rules
 
 
-def _hist_start() -> float:
+def summarise(paths: list[str], thresholds: list[float], bands: list[tuple[float, float]] | None = None) -> str:
     from stereo_unc.inference.view_match import HIST_START
 
-    return HIST_START
-
-
-def summarise(paths: list[str], thresholds: list[float], bands: list[tuple[float, float]] | None = None) -> str:
     rows = [r for r in load_rows(paths) if "sgbm_none" in r]
     cells = sorted({(r["kind"], r["cond"]) for r in rows})
-    rules = _rules(thresholds, bands or [], all("model_points_chosen" in r for r in rows if r["w1"] >= _hist_start()))
+    rules = _rules(thresholds, bands or [], all("model_points_chosen" in r for r in rows if r["w1"] >= HIST_START))
     out = [f"{len(rows)} rows; cells: " + " ".join(f"{k}/{c}" for k, c in cells)]
     for m in ("sgbm", "model"):
         out.append(f"{m} EPE per cell; rows > 1.1x SGBM on the pair as given; cells > 1 % worse than the rule before")

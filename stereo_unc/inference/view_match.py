@@ -152,36 +152,46 @@ def search_levels(width: int) -> int:
     return min(nd, (width - 1) // 16 * 16)
 
 
-def correspondences(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The values [N, C] of the left view and of the right view at the points SGBM matches consistently, both
-    views resized to :data:`SCALE` (area averaging)."""
-    ls = _channels(cv2.resize(left, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_AREA))
-    rs = _channels(cv2.resize(right, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_AREA))
+def _rgb(img: np.ndarray) -> np.ndarray:
+    """A grey view (H x W or H x W x 1) as three equal channels; an RGB view as it is."""
+    return img if img.ndim == 3 and img.shape[2] == 3 else np.repeat(_channels(img)[..., :1], 3, axis=2)
+
+
+def _scaled(img: np.ndarray) -> np.ndarray:
+    return _channels(cv2.resize(img, None, fx=SCALE, fy=SCALE, interpolation=cv2.INTER_AREA))
+
+
+def _matches(ls: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`correspondences` with the left view already at :data:`SCALE` (:func:`_scaled`)."""
+    rs = _scaled(right)
     nd = search_levels(ls.shape[1])
     if nd < 16 or min(ls.shape[:2]) < 8:
         return ls[:0].reshape(0, ls.shape[2]), rs[:0].reshape(0, rs.shape[2])
-    rgb = (lambda x: x) if ls.shape[2] == 3 else (lambda x: np.repeat(x, 3, axis=2))
-    disp = sgbm_raw(np.ascontiguousarray(rgb(ls)), np.ascontiguousarray(rgb(rs)), nd)
+    disp = sgbm_raw(np.ascontiguousarray(_rgb(ls)), np.ascontiguousarray(_rgb(rs)), nd)
     ys, xs = np.nonzero(np.isfinite(disp))
     xr = np.round(xs - disp[ys, xs]).astype(np.int64)
     keep = xr >= 0
     return ls[ys[keep], xs[keep]], rs[ys[keep], xr[keep]]
 
 
+def correspondences(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The values [N, C] of the left view and of the right view at the points SGBM matches consistently, both
+    views resized to :data:`SCALE` (area averaging)."""
+    return _matches(_scaled(left), right)
+
+
 def pair_noise(left: np.ndarray, right: np.ndarray) -> float:
     """The noise the predictor's later steps will see, grey levels: the left view's noise sigma times the exposure
     gain of the pair (stereo_unc.inference.denoise, stereo_unc.inference.exposure)."""
-    rgb = left if left.ndim == 3 else np.repeat(left[..., None], 3, axis=2)
-    rgb_r = right if right.ndim == 3 else np.repeat(right[..., None], 3, axis=2)
-    return noise_sigma(left) * exposure_gain(rgb, rgb_r).gain
+    return noise_sigma(left) * exposure_gain(_rgb(left), _rgb(right)).gain
 
 
-def _tone_map(left: np.ndarray, view: np.ndarray) -> tuple[np.ndarray, int]:
-    """:data:`ITERATIONS` quantile-matching steps of ``view`` onto ``left`` (steps 2-4 of the module docstring)
-    and the number of corresponding points the last step used."""
+def _tone_map(ls: np.ndarray, view: np.ndarray) -> tuple[np.ndarray, int]:
+    """:data:`ITERATIONS` quantile-matching steps of ``view`` onto the left view (``ls``: at :data:`SCALE`; steps 2-4
+    of the module docstring) and the number of corresponding points the last step used."""
     points = 0
     for _ in range(ITERATIONS):
-        lv, rv = correspondences(left, view)
+        lv, rv = _matches(ls, view)
         points = len(lv)
         if points < MIN_POINTS:
             break
@@ -202,16 +212,17 @@ def match_views(left: np.ndarray, right: np.ndarray, hist_start: float = HIST_ST
             return right, ViewMatch(diff, False, None, "as given", 0, noise, "histogram")
         matched = match_to(right, left)
         return matched, ViewMatch(diff, True, histogram_difference(left, matched), "as given", 0, noise, "histogram")
+    ls = _scaled(left)  # the left view is searched at the working scale once for every step below
     if diff < hist_start:
-        cur, points = _tone_map(left, right)
+        cur, points = _tone_map(ls, right)
         start = "as given"
     elif not choose:
-        cur, points = _tone_map(left, match_to(right, left))
+        cur, points = _tone_map(ls, match_to(right, left))
         start = "histogram-matched"
     else:
-        given, _ = _tone_map(left, right)
-        hist, _ = _tone_map(left, match_to(right, left))
-        n_given, n_hist = len(correspondences(left, given)[0]), len(correspondences(left, hist)[0])
+        given, _ = _tone_map(ls, right)
+        hist, _ = _tone_map(ls, match_to(right, left))
+        n_given, n_hist = len(_matches(ls, given)[0]), len(_matches(ls, hist)[0])
         cur, points, start = (hist, n_hist, "histogram-matched") if n_hist > n_given else (given, n_given, "as given")
     if cur is right:
         return right, ViewMatch(diff, False, None, start, points, noise)
