@@ -5,10 +5,16 @@
 - ``tunnel:G``: the KITTI frames far darker than ``--corrupt dark:5`` (linear gain G, e.g. 0.02 or 0.01; the
   reference camera's photon noise and read noise 0.01, stable_seed("tunnel", G, scene, view)), both models with
   the automatic range, as ``stereo-unc predict`` runs them.
+- ``scale:F``: both views resized by ``F`` and the GT with them (stereo_unc.training.realdev.rescale): smaller
+  images with smaller disparities, as Middlebury 2001 / 2003 and ETH3D ship them; both models with the automatic
+  range.
 
-    python benchmarks/unseen_conditions.py [--case grey] [--case tunnel:0.02] [--root ../shared/data/real-dev]
+    python benchmarks/unseen_conditions.py [--case grey] [--case tunnel:0.02] [--case scale:0.5] [--spearman]
+        [--weights NAME|PATH] [--root ../shared/data/real-dev]
 
-Prints one line per scene and case (EPE of the default, of SGBM, their ratio) and the worst ratio per case.
+Prints one line per scene and case (EPE of the default, of SGBM, their ratio; with ``--spearman`` also
+Spearman(uncertainty, |error|) of the default and of SGBM's left-right check, as realdev_eval.py scores it) and
+the worst ratio per case.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-CASES = ("grey", "tunnel:0.02", "tunnel:0.01")
+CASES = ("grey", "tunnel:0.02", "tunnel:0.01", "scale:0.5")
 READ_NOISE = 0.01
 
 
@@ -37,38 +43,49 @@ def tunnel(img: np.ndarray, gain: float, name: str, view: str) -> np.ndarray:
 
 
 def main() -> None:
-    from realdev_eval import epe
+    from realdev_eval import score_one
 
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training.realdev import split
+    from stereo_unc.training.realdev import rescale, split
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--case", action="append", default=None, help="grey or tunnel:GAIN")
+    ap.add_argument("--case", action="append", default=None, help="grey, tunnel:GAIN or scale:F")
+    ap.add_argument("--spearman", action="store_true", help="also the uncertainty ranking of both")
+    ap.add_argument("--weights", default="default", help="the model set against SGBM (name or path)")
+    ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--root", default=str(ROOT.parent / "shared" / "data" / "real-dev"))
     a = ap.parse_args()
-    model, sgbm = Predictor("default"), Predictor("sgbm")
+    model, sgbm = Predictor(a.weights, threads=a.threads), Predictor("sgbm", threads=a.threads)
     val = split(a.root)["val"]
     for case in a.case or CASES:
         kind, _, arg = case.partition(":")
-        if kind not in ("grey", "tunnel"):
-            raise SystemExit(f"unknown case {case!r}: grey or tunnel:GAIN")
-        ratios = []
+        if kind not in ("grey", "tunnel", "scale"):
+            raise SystemExit(f"unknown case {case!r}: grey, tunnel:GAIN or scale:F")
+        ratios, wins = [], []
         for s in val:
             if kind == "tunnel" and s.kind != "kitti":
                 continue
             left, right, gt = s.load()
             if kind == "grey":
                 left, right, md = grey(left), grey(right), (192 if s.kind == "kitti" else None)
-            else:
+            elif kind == "tunnel":
                 g = float(arg)
                 left, right, md = tunnel(left, g, s.name, "left"), tunnel(right, g, s.name, "right"), None
-            e_m = epe(model.predict(left, right, max_disp=md), gt)
-            e_s = epe(sgbm.predict(left, right, max_disp=md), gt)
-            ratios.append(e_m / e_s)
-            print(f"{case:12s} {s.kind:10s} {s.name:10s} default {e_m:6.3f}  sgbm {e_s:6.3f}  ratio {ratios[-1]:.2f}",
-                  flush=True)
+            else:
+                left, right, gt = rescale(left, right, gt, float(arg))
+                md = None
+            m = score_one(model.predict(left, right, max_disp=md, keep_params=False), gt)
+            c = score_one(sgbm.predict(left, right, max_disp=md), gt)
+            ratios.append(m["epe"] / c["epe"])
+            line = (f"{case:12s} {s.kind:10s} {s.name:10s} default {m['epe']:6.3f}  sgbm {c['epe']:6.3f}  "
+                    f"ratio {ratios[-1]:.2f}")
+            if a.spearman:
+                wins.append(m["spearman"] > c["spearman"])
+                line += f"  spearman {m['spearman']:.3f} / LR {c['spearman']:.3f}"
+            print(line, flush=True)
+        tail = f"; Spearman above SGBM+LR on {sum(wins)} of {len(wins)}" if a.spearman else ""
         print(f"{case}: worst ratio {max(ratios):.2f}, default better on {sum(r < 1 for r in ratios)} of "
-              f"{len(ratios)}", flush=True)
+              f"{len(ratios)}{tail}", flush=True)
 
 
 if __name__ == "__main__":

@@ -472,3 +472,10 @@ def test_real_calibration_collects_the_raw_distribution_of_calibrated_weights(mo
     params, y, kinds, names = collect("default", "unused", per_scene=500)
     assert names == ["kitti/toy"] and len(y) == 500
     assert float(params.alpha.min()) >= 2.0 - 1e-4
+
+
+def test_cache_range_is_the_benchmarks_and_automatic_for_rescaled_copies():
+    from stereo_unc.training.cue_fit import cache_range
+
+    assert cache_range("kitti", None) == 192 and cache_range("kitti", "dark:3") == 192
+    assert cache_range("kitti", "scale:0.5") is None and cache_range("middlebury", None) is None

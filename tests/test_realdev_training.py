@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -110,3 +112,31 @@ def test_a_held_out_fold_outside_the_folds_is_a_clear_error():
     root = shared_path("data", "real-dev")
     with pytest.raises(OptionError, match="holdout_fold"):
         RealDevCrops(_cfg(root, ["data.folds=2", "data.holdout_fold=2"]), seed=0, with_sgbm=False)
+
+
+def test_rescale_shrinks_views_and_gt_and_keeps_unknown_gt():
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    right = rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
+    gt = np.full((40, 60), 12.0, np.float32)
+    gt[:, :30] = np.inf
+    sl, sr, sg = realdev.rescale(left, right, gt, 0.5)
+    assert sl.shape == sr.shape == (20, 30, 3) and sl.dtype == np.uint8 and sg.shape == (20, 30)
+    assert np.all(np.isinf(sg[:, :15])) and np.allclose(sg[:, 15:], 6.0)
+    assert abs(float(sl.mean()) - float(left.mean())) < 2.0  # an area filter, not a crop
+    with pytest.raises(ValueError):
+        realdev.rescale(left, right, gt, 1.5)
+
+
+def test_copy_of_a_scene_rescales_or_corrupts_by_its_spec(monkeypatch):
+    rng = np.random.default_rng(1)
+    views = (rng.integers(0, 256, (32, 48, 3), dtype=np.uint8), rng.integers(0, 256, (32, 48, 3), dtype=np.uint8),
+             np.full((32, 48), 8.0, np.float32))
+    scene = realdev.Scene("kitti", "x", *(Path("/nonexistent"),) * 3, 256.0)
+    monkeypatch.setattr(realdev.Scene, "load", lambda self: tuple(np.copy(v) for v in views))
+    same = realdev.copy_of(scene, None)
+    assert all(np.array_equal(a, b) for a, b in zip(same, views, strict=True))
+    small = realdev.copy_of(scene, "scale:0.25")
+    assert small[0].shape == (8, 12, 3) and np.allclose(small[2], 2.0)
+    dark = realdev.copy_of(scene, "dark:3")
+    assert dark[0].shape == views[0].shape and dark[0].mean() < views[0].mean() and np.array_equal(dark[2], views[2])

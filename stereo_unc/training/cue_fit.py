@@ -328,16 +328,25 @@ def load_cached(path: str | Path) -> CachedScene:
                        z["d0"] if "d0" in z.files else None, comp=z["comp"] if "comp" in z.files else None)
 
 
+def cache_range(kind: str, spec: str | None) -> int | None:
+    """The range a cached scene is made at, as the benchmarks score it: KITTI at 192 px, Middlebury and rescaled
+    copies (``scale:F``) with the automatic range pass."""
+    from stereo_unc.training.realdev import SCALE_SPEC
+
+    return 192 if kind == "kitti" and not (spec or "").startswith(SCALE_SPEC + ":") else None
+
+
 def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
                 corruptions: Sequence[str] = (), threads: int | None = None,
                 log: Callable[[str], None] = print, folds: int = 1, fold: int = -1) -> list[Path]:
-    """Cache every real-dev scene (train and val; ``corruptions``: also corrupted copies of the training
-    scenes, specs of stereo_unc.evaluation.corrupt) under ``out_dir``; existing files are kept (resumable).
+    """Cache every real-dev scene (train and val; ``corruptions``: also copies of the training scenes, specs of
+    stereo_unc.evaluation.corrupt or ``scale:F``, rescaled by stereo_unc.training.realdev.rescale, each with the
+    automatic range) under ``out_dir``; existing files are kept (resumable).
     With ``fold = k >= 0``: only the training scenes of cross-fitting fold k (stereo_unc.training.realdev.fold_of)
     and their corrupted copies, no validation scene - the out-of-fold part of a cache whose ``source`` was trained
     with ``data.holdout_fold = k``."""
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training.realdev import split, split_fold
+    from stereo_unc.training.realdev import copy_of, split, split_fold
     from stereo_unc.weights import LoadedWeights
 
     if threads:
@@ -357,12 +366,8 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
         if path.is_file():
             continue
         t = time.perf_counter()
-        left, right, gt = sc.load()
-        if corr is not None:
-            from stereo_unc.evaluation.corrupt import parse_corruptions
-
-            left, right = parse_corruptions(corr)[0].apply(left, right, f"{sc.kind}/{sc.name}")
-        md = 192 if sc.kind == "kitti" else None
+        left, right, gt = copy_of(sc, corr)
+        md = cache_range(sc.kind, corr)
         c = cache_scene(pr, left, right, gt, md, sc.kind, sc.name + tag)
         c.meta["corrupt"] = corr
         if fold >= 0:
@@ -373,16 +378,12 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
 
 
 def _cached_pair(s: CachedScene, root: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """The (possibly corrupted) pair a cached scene was made from."""
-    from stereo_unc.training.realdev import scenes
+    """The (possibly corrupted or rescaled) pair a cached scene was made from."""
+    from stereo_unc.training.realdev import copy_of, scenes
 
     base = s.name.partition("@")[0]
     sc = next(x for x in scenes(root) if x.kind == s.kind and x.name == base)
-    left, right, _ = sc.load()
-    if s.meta.get("corrupt"):
-        from stereo_unc.evaluation.corrupt import parse_corruptions
-
-        left, right = parse_corruptions(s.meta["corrupt"])[0].apply(left, right, f"{sc.kind}/{sc.name}")
+    left, right, _ = copy_of(sc, s.meta.get("corrupt"))
     return left, right
 
 
@@ -414,7 +415,7 @@ def add_comparator(path: str | Path, root: str | Path) -> bool:
     if s.comp is not None:
         return False
     left, right = _cached_pair(s, root)
-    md = search_range(left, right, 192 if s.kind == "kitti" else None, 1.0, {})
+    md = search_range(left, right, cache_range(s.kind, s.meta.get("corrupt")), 1.0, {})
     s.comp = sgbm(left, right, md).disparity.astype(np.float32)
     save_cached(s, path)
     return True
@@ -430,7 +431,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     c = sub.add_parser("cache", help="cache cue maps of every real-dev scene (resumable)")
     c.add_argument("--root", required=True)
     c.add_argument("--out", required=True)
-    c.add_argument("--corrupt", default="", help="also corrupted copies of the training scenes, e.g. dark:3,noise:3")
+    c.add_argument("--corrupt", default="",
+                   help="also copies of the training scenes: corrupted (dark:3,noise:3) or rescaled (scale:0.5)")
     c.add_argument("--threads", type=int, default=1)
     c.add_argument("--source", default=SOURCE, help="the frozen model (weights name or path)")
     c.add_argument("--folds", type=int, default=1, help="cross-fitting folds of the train split")

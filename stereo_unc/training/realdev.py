@@ -89,3 +89,37 @@ def split_fold(train: list[Scene], folds: int, fold: int, what: str = "fold") ->
     return ([s for s in train if of[f"{s.kind}/{s.name}"] != fold],
             [s for s in train if of[f"{s.kind}/{s.name}"] == fold])
 
+
+
+#: how a rescaled copy of a scene is named where a corruption spec would be: ``scale:F`` (``0 < F <= 1``)
+SCALE_SPEC = "scale"
+
+
+def rescale(left: np.ndarray, right: np.ndarray, gt: np.ndarray,
+            f: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pair and its GT at ``f`` times the size: the views by the area filter, the GT by nearest sampling with
+    its values times ``f`` (unknown stays unknown). Smaller images with smaller disparities, as Middlebury 2001 /
+    2003 and ETH3D ship them; ``0 < f <= 1``."""
+    import cv2
+
+    if not 0 < f <= 1:
+        raise ValueError(f"scale must be in (0, 1], got {f}")
+    h, w = gt.shape
+    size = (max(1, round(w * f)), max(1, round(h * f)))
+    small = [cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in (left, right)]
+    return small[0], small[1], cv2.resize(gt.astype(np.float32), size, interpolation=cv2.INTER_NEAREST) * np.float32(f)
+
+
+def copy_of(scene: Scene, spec: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(left, right, gt) of a scene as given (``spec`` None), rescaled (``scale:F``, :func:`rescale`) or under a
+    seeded corruption of stereo_unc.evaluation.corrupt (``dark:3``; GT unchanged)."""
+    left, right, gt = scene.load()
+    if not spec:
+        return left, right, gt
+    name, _, arg = spec.partition(":")
+    if name == SCALE_SPEC:
+        return rescale(left, right, gt, float(arg))
+    from stereo_unc.evaluation.corrupt import parse_corruptions
+
+    left, right = parse_corruptions(spec)[0].apply(left, right, f"{scene.kind}/{scene.name}")
+    return left, right, gt
