@@ -90,7 +90,6 @@ def split_fold(train: list[Scene], folds: int, fold: int, what: str = "fold") ->
             [s for s in train if of[f"{s.kind}/{s.name}"] == fold])
 
 
-
 #: how a rescaled copy of a scene is named where a corruption spec would be: ``scale:F`` (``0 < F <= 1``)
 SCALE_SPEC = "scale"
 
