@@ -1,5 +1,5 @@
 """Peak memory growth of one untiled prediction per image row, the measurement behind the band estimate of
-stereo_unc.inference.run.estimate_memory: the bundled pair upscaled to 2964 px wide, cropped to ``--rows``
+stereo_unc.inference.memory_plan.estimate_memory: the bundled pair upscaled to 2964 px wide, cropped to ``--rows``
 rows, predicted once in a fresh process per size (``ru_maxrss``), at max_disp 256.
 
     python benchmarks/memory_growth.py [--weights default] [--rows 200 400]

@@ -23,15 +23,24 @@ from stereo_unc.classical.resample import bilinear_rows
 #: stereo_unc.mogel.EPS / ALPHA_MAX (Python floats: they take the dtype of the array they meet)
 EPS = 1e-6
 ALPHA_MAX = 1e4
-#: output rows per chunk of the full-resolution moments (stereo_unc.models.hybrid.ROW_CHUNK)
+#: output rows per chunk of the full-resolution moments
 ROW_CHUNK = 64
 
 
 def softplus(x: np.ndarray) -> np.ndarray:
-    """``F.softplus(x)`` (beta 1, threshold 20: ``x`` itself above 20), float32."""
-    with np.errstate(over="ignore"):
-        y = np.log1p(np.exp(x))
-    return np.where(x > np.float32(20.0), x, y)
+    """``F.softplus(x)`` (beta 1, threshold 20: ``x`` itself above 20), float32. ``log1p(u)`` of ``u = exp(x)`` is
+    ``log(w) - ((w - 1) - u) / w`` with ``w = 1 + u`` rounded (the correction of the rounding in ``1 + u``; within
+    4e-7 relative of the float64 value): numpy's vectorised ``log`` instead of its scalar ``log1p``."""
+    one, top = np.float32(1.0), np.float32(20.0)
+    u = np.minimum(x, top)
+    np.exp(u, out=u)
+    w = u + one
+    c = w - one
+    c -= u
+    c /= w
+    np.log(w, out=w)
+    w -= c
+    return np.where(x > top, x, w)
 
 
 def log_softmax(x: np.ndarray, axis: int = 0) -> np.ndarray:

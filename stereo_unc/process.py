@@ -38,7 +38,7 @@ def tune_malloc() -> dict[str, int]:
     which mapped each band's large blocks afresh, in the same benchmarks/predict_fullres.py run). The price is
     peak memory: holes between live blocks do not always fit the next tensor, so the heap ends up larger than the
     most memory in use at once (measured +40 % for one 741x497 prediction), which the memory plan of tiled images
-    allows for (stereo_unc.inference.run.KEPT_HEAP_SLACK). ``mallopt`` acts on the
+    allows for (stereo_unc.inference.memory_plan.KEPT_HEAP_SLACK). ``mallopt`` acts on the
     running process (the ``MALLOC_*_`` environment variables are read only at process start). A threshold the user set
     (``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_`` or ``GLIBC_TUNABLES``) is left alone, and
     ``STEREO_UNC_MALLOC=default`` turns this off. The Python API does not call it (it would change the

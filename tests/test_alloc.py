@@ -14,9 +14,6 @@ import sys
 
 import numpy as np
 import pytest
-import torch
-
-from stereo_unc.models import matching
 
 #: shared by the subprocess scripts: mapped_bytes(n) = how much glibc mmapped for one malloc(n) (freed again)
 _MALLINFO = r"""
@@ -100,15 +97,6 @@ def test_a_threshold_the_user_set_is_left_alone():
     assert got["mmapped"] >= 64 << 20  # the user's 1 MB threshold is in force
 
 
-def test_census_bits_same_with_and_without_gradients():
-    grey = torch.rand(2, 1, 41, 67, generator=torch.Generator().manual_seed(3))
-    with torch.no_grad():
-        fast = matching.census_bits(grey, 2)
-    slow = matching.census_bits(grey.clone().requires_grad_(True), 2)
-    assert torch.equal(fast, slow.detach())
-    slow.sum().backward()
-
-
 _PREFAULT = r"""
 import ctypes, json
 from stereo_unc.cli import app
@@ -175,7 +163,8 @@ def test_tiled_plan_allows_for_the_kept_heap(monkeypatch, tmp_path):
     import cv2
 
     from stereo_unc import process
-    from stereo_unc.inference import run
+    from stereo_unc.inference import memory_plan as mp
+    from stereo_unc.inference.options import PredictOptions
     from stereo_unc.inference.predictor import Predictor
 
     img = tmp_path / "l.png"
@@ -183,23 +172,13 @@ def test_tiled_plan_allows_for_the_kept_heap(monkeypatch, tmp_path):
     p = Predictor("sgbm")
     p.model = object()  # only its overlap and the estimate below are read
     monkeypatch.setattr(Predictor, "tile_overlap", property(lambda self: 48))
-    monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)
-    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + run.WHOLE_IMAGE_BYTES * 100 * 1000)
+    monkeypatch.setattr(mp, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)
+    opts = PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + mp.WHOLE_IMAGE_BYTES * 100 * 1000)
                               / 2**30)
     monkeypatch.setattr(process, "MALLOC_TUNING", {})
-    plain = run.check_memory(p, img, opts)
+    plain = mp.check_memory(p, img, opts)
     monkeypatch.setattr(process, "MALLOC_TUNING", {"M_TRIM_THRESHOLD": -1})
-    kept = run.check_memory(p, img, opts)
+    kept = mp.check_memory(p, img, opts)
     assert plain is not None and kept is not None
     assert (plain.rows + 96) * 100 * 1000 <= 100 * 400 * 1000
-    assert (kept.rows + 96) * 100 * 1000 * run.KEPT_HEAP_SLACK <= 100 * 400 * 1000 and kept.rows < plain.rows
-
-
-@pytest.mark.parametrize("chunk", [1 << 10, 1 << 14, 1 << 30])
-def test_local_cost_inference_path_is_bit_identical(chunk):
-    g = torch.Generator().manual_seed(1)
-    bl, br = torch.rand(2, 24, 37, 71, generator=g), torch.rand(2, 24, 37, 71, generator=g)
-    d = torch.rand(2, 1, 37, 71, generator=g) * 30
-    offs = torch.arange(-4, 5, dtype=torch.float32)
-    graph = matching.local_cost(bl.requires_grad_(True), br, d, offs)  # the differentiable path
-    assert torch.equal(matching._local_cost_chunked(bl.detach(), br, d, offs, chunk), graph.detach())
+    assert (kept.rows + 96) * 100 * 1000 * mp.KEPT_HEAP_SLACK <= 100 * 400 * 1000 and kept.rows < plain.rows

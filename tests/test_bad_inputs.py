@@ -211,8 +211,8 @@ def test_memory_limit_env(capsys, fx, tmp_path, monkeypatch):
 
 def test_memory_estimate_bounds_measured_peak():
     """The estimate grows with the image and is above the peak measured for this model (see docstring)."""
+    from stereo_unc.inference.memory_plan import estimate_memory
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.inference.run import estimate_memory
 
     p = Predictor("sgbm")
     small, big = estimate_memory(p, 96, 64, 64), estimate_memory(p, 1920, 1080, 64)

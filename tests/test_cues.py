@@ -146,7 +146,7 @@ def test_predictor_moment_maps_in_row_chunks_equal_moments(tail, alpha_min):
     core rows included (the sums behind the image-level summary); with the tail calibration too."""
     from stereo_unc import mogel
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.models.hybrid import ROW_CHUNK
+    from stereo_unc.mogel_maps import ROW_CHUNK
 
     p = Predictor.__new__(Predictor)
     p.K, p.calibration_scale, p.calibration_power, p.calibration_tail = 4, 1.2, 0.0, tail
@@ -338,25 +338,12 @@ def test_exported_cue_weights_load_and_predict(tmp_path, small_pair):
     assert np.isfinite(b.epistemic).all() and b.meta["predictor"]["calibration_scale"] == 1.3
 
 
-def test_interpolate_rows_equals_the_whole_upsampling_for_any_size():
-    import torch.nn.functional as F
-
-    from stereo_unc.models.hybrid import interpolate_rows
-
-    g = torch.Generator().manual_seed(3)
-    for (h, w), (hh, ww) in [((20, 16), (40, 32)), ((21, 17), (41, 33)), ((5, 7), (41, 13)), ((30, 30), (31, 29))]:
-        t = torch.randn(2, 3, h, w, generator=g)
-        full = F.interpolate(t, size=(hh, ww), mode="bilinear", align_corners=False)
-        for r0 in range(0, hh, 7):
-            r1 = min(hh, r0 + 7)
-            torch.testing.assert_close(interpolate_rows(t, (hh, ww), r0, r1), full[..., r0:r1, :], rtol=0, atol=2e-6)
-
-
 @pytest.mark.parametrize("blend", [False, True])
 def test_predictor_half_resolution_path_equals_the_full_map(small_pair, blend):
-    """The predictor runs a cue-head model with ``mog_half`` (parameters at 1/2 resolution, upsampled row chunk by
-    row chunk into the moments); the model's full-resolution ``mog_raw`` gives the same maps and parameters. Odd
-    image sizes (the head's 1/2 resolution is then not exactly half)."""
+    """The predictor runs a cue-head model through stereo_unc.cue_hybrid.forward (the numpy forward both runtimes
+    run, with the model's conv stacks; parameters at 1/2 resolution, upsampled row chunk by row chunk into the
+    moments); the model's own differentiable forward (full-resolution ``mog_raw``) gives the same maps and
+    parameters. Odd image sizes (the head's 1/2 resolution is then not exactly half)."""
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.models.registry import create_model
     from stereo_unc.weights import LoadedWeights
@@ -371,8 +358,8 @@ def test_predictor_half_resolution_path_equals_the_full_map(small_pair, blend):
     left, right, _ = small_pair
     left, right = np.ascontiguousarray(left[:-1, :-3]), np.ascontiguousarray(right[:-1, :-3])
     pred = Predictor(loaded=LoadedWeights(model, "t", "", "t"))
+    assert pred.numpy_forward
     half = pred.predict(left, right, max_disp=32, keep_params=True)
-    assert not hasattr(model, "half_mog")  # an argument of the forward, not a flag flipped on the model
 
     class Full(Predictor):
         def forward(self, *a, **k):  # the model's own full-resolution output

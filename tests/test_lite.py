@@ -110,6 +110,13 @@ def test_numpy_steps_match_pytorchs_operators():
     for k in (3, 7):
         ref = F.avg_pool2d(torch.from_numpy(g)[:, None], k, 1, k // 2, count_include_pad=False)[:, 0].numpy()
         np.testing.assert_array_equal(avg_pool_same(g, k), ref)
+    x = np.concatenate([rng.standard_normal(4000).astype(np.float32) * 8,
+                        np.array([-200, -30, -17, 0, 1e-8, 19.9, 20, 20.1, 89, 1e4, np.inf, -np.inf], np.float32)])
+    ref = np.where(x > 20, x, np.log1p(np.exp(x.astype(np.float64)))).astype(np.float32)
+    got = mogel_maps.softplus(x)
+    assert got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, rtol=5e-7, atol=0)
+    np.testing.assert_allclose(got, F.softplus(torch.from_numpy(x)).numpy(), rtol=1e-6, atol=0)
     mog = rng.standard_normal((4 * 3, 5, 6)).astype(np.float32) * 3
     got = mogel_maps.pixel_moments(mog, 3, 1.7, alpha_min=2.0, power=0.3)
     ref = mogel.pixel_moments(torch.from_numpy(mog)[None], 3, 1.7, alpha_min=2.0, power=0.3)
@@ -315,7 +322,7 @@ def test_both_predictors_meet_the_protocol_the_runner_takes(predictors):
 
 
 def test_the_memory_plan_sizes_lite_by_its_own_footprint(predictors):
-    from stereo_unc.inference.run import CUE_HYBRID_BYTES, LITE_HYBRID_BYTES, estimate_memory
+    from stereo_unc.inference.memory_plan import CUE_HYBRID_BYTES, LITE_HYBRID_BYTES, estimate_memory
 
     ref, lite = predictors
     w, h = 2964, 1988
@@ -326,7 +333,8 @@ def test_the_memory_plan_sizes_lite_by_its_own_footprint(predictors):
 def test_auto_takes_torch_for_an_image_lite_would_tile(tmp_path, demo_pair, cli, predictors):
     """--runtime auto runs lite while the image fits whole, torch once lite would need row bands (or would not fit):
     at the same budget lite's bands are 2.4x shorter and may lose context."""
-    from stereo_unc.inference.run import PredictOptions, estimate_memory
+    from stereo_unc.inference.memory_plan import estimate_memory
+    from stereo_unc.inference.options import PredictOptions
     from stereo_unc.lite.select import lite_would_tile
 
     lp, rp = _write_pair(tmp_path, demo_pair)  # 300x200

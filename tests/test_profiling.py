@@ -21,7 +21,7 @@ torch.set_num_threads(1)
 TOP_KEYS = {"schema", "model", "input", "device", "flops", "stages", "latency", "memory", "throughput"}
 STAGE_KEYS = {"name", "module", "flops", "gflops", "executed_flops", "executed_gflops", "flops_percent", "params",
               "median_s", "p90_s", "note"}
-LATENCY_KEYS = {"warmup", "repeats", "end_to_end", "network", "samples_s", "scope"}
+LATENCY_KEYS = {"warmup", "repeats", "end_to_end", "network", "samples_s", "scope", "runtime"}
 FLOPS_KEYS = {"architecture", "executed", "differ", "counted", "not_counted"}
 MODEL_KEYS = {"name", "family", "K", "params", "params_m", "config", "file_size_bytes", "file_size_note",
               "sha256", "untrained", "weights"}
@@ -304,3 +304,19 @@ def test_cli_prints_architecture_and_executed_counts(capsys: pytest.CaptureFixtu
     main(["profile", "--arch", "hybrid-sgbm", "--size", "64x96", "--repeats", "0", "--threads", "1"])
     out = capsys.readouterr().out
     assert "GFLOPs: " in out and "architecture = executed" in out and "executed GFLOPs" not in out
+
+
+def test_profile_times_the_runtime_predict_would_take() -> None:
+    """The default ships lite graphs: ``--runtime auto`` times the lite runtime (what ``predict`` runs), ``torch``
+    the torch modules; the FLOP and parameter counts are the torch modules' either way."""
+    lite = P.profile_model("default", size=(96, 160), repeats=1, warmup=0, threads=1, max_disp=32, runtime="auto")
+    torch_rec = P.profile_model("default", size=(96, 160), repeats=1, warmup=0, threads=1, max_disp=32,
+                                runtime="torch")
+    assert lite["latency"]["runtime"] == "lite" and torch_rec["latency"]["runtime"] == "torch"
+    assert lite["flops"] == torch_rec["flops"] and lite["model"]["params"] == torch_rec["model"]["params"]
+    assert lite["latency"]["end_to_end"]["median_s"] > 0 and lite["latency"]["network"]["median_s"] > 0
+    rows = {s["name"]: s["flops"] for s in torch_rec["stages"] if s["flops"] is not None}
+    assert min(rows.values()) >= 0 and rows["refine U-Net"] > 0 and rows["uncertainty U-Net"] > 0  # by module
+    assert sum(rows.values()) == torch_rec["flops"]["executed"]["total"]
+    with pytest.raises(OptionError, match="no lite graphs"):
+        P.profile_model(arch="hybrid-sgbm", size=(64, 96), repeats=0, threads=1, runtime="lite")

@@ -124,7 +124,8 @@ def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch
     import cv2
     import torch
 
-    from stereo_unc.inference import run
+    from stereo_unc.inference import memory_plan as mp
+    from stereo_unc.inference.options import PredictOptions
     from stereo_unc.inference.tiling import DEFAULT_OVERLAP
     from stereo_unc.io.checkpoint import FORMAT, save_atomic
     from stereo_unc.models.registry import create_model, model_config
@@ -136,13 +137,13 @@ def test_memory_plan_keeps_the_model_overlap_or_falls_back(tmp_path, monkeypatch
     assert p.tile_overlap == 192
     img = tmp_path / "l.png"
     cv2.imwrite(str(img), np.zeros((1000, 100, 3), np.uint8))
-    monkeypatch.setattr(run, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)  # 1 kB per pixel
-    whole = run.WHOLE_IMAGE_BYTES * 100 * 1000  # the image's own maps, beside every band (check_memory)
-    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 600 * 1000 + whole) / 2**30)  # 600-row bands
-    plan = run.check_memory(p, img, opts)
+    monkeypatch.setattr(mp, "estimate_memory", lambda pr, w, h, *a, **k: w * h * 1000)  # 1 kB per pixel
+    whole = mp.WHOLE_IMAGE_BYTES * 100 * 1000  # the image's own maps, beside every band (check_memory)
+    opts = PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 600 * 1000 + whole) / 2**30)  # 600-row bands
+    plan = mp.check_memory(p, img, opts)
     assert plan is not None and plan.overlap == 192 and plan.rows + 2 * 192 <= 600
-    opts = run.PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + whole) / 2**30)  # 192 too wide
-    plan = run.check_memory(p, img, opts)
+    opts = PredictOptions(out_dir=tmp_path, max_memory_gb=(100 * 400 * 1000 + whole) / 2**30)  # 192 too wide
+    plan = mp.check_memory(p, img, opts)
     assert plan is not None and DEFAULT_OVERLAP <= plan.overlap < 192 and plan.rows >= 64
     assert plan.rows + 2 * plan.overlap <= 400
     left = np.random.default_rng(0).integers(0, 255, (1000, 100, 3), dtype=np.uint8)

@@ -56,7 +56,7 @@ def resize_width(a: np.ndarray, w_out: int) -> np.ndarray:
 
 def bilinear_rows(a: np.ndarray, size: tuple[int, int], r0: int, r1: int) -> np.ndarray:
     """Rows ``r0:r1`` of ``F.interpolate(a[None], size, mode="bilinear", align_corners=False)[0]`` for [C,h,w] ``a``,
-    from the source rows they read only (stereo_unc.models.hybrid.interpolate_rows): the width pass, then the
+    from the source rows they read only: the width pass, then the
     two-row blend ``top (1 - lam) + bottom lam``."""
     h = a.shape[-2]
     i0, i1, lam = _axis_weights(h, int(size[0]))

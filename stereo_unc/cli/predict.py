@@ -84,7 +84,8 @@ def predict(
     try:
         from stereo_unc.inference import pairs as P
         from stereo_unc.inference.intervals import check_levels
-        from stereo_unc.inference.run import PredictOptions, check_sizes, load_calib, predict_pairs
+        from stereo_unc.inference.options import PredictOptions
+        from stereo_unc.inference.run import check_sizes, load_calib, predict_pairs
         from stereo_unc.lite.select import open_predictor
 
         if refused is not None:

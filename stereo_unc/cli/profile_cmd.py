@@ -66,7 +66,8 @@ def _print_profile(rec: dict[str, Any], out: Any) -> None:
     if lat["repeats"]:
         mem = rec["memory"] or {}
         tp = rec["throughput"]
-        out.print(f"latency: end to end median {_ms(lat['end_to_end']['median_s'])} ms, "
+        out.print(f"latency ({lat.get('runtime', 'torch')} runtime): end to end median "
+                  f"{_ms(lat['end_to_end']['median_s'])} ms, "
                   f"p90 {_ms(lat['end_to_end']['p90_s'])} ms; "
                   f"network median {_ms(lat['network']['median_s'])} ms "
                   f"({lat['warmup']} warm-up, {lat['repeats']} timed)")
@@ -152,6 +153,9 @@ def profile(
     plot: str = typer.Option(None, "--plot", help="With --sweep: write a PNG plot here (needs matplotlib)."),
     flops_on: str = typer.Option("auto", "--flops-on", help="Count the executed FLOPs on 'meta' (no "
                                  "compute; STTR), 'device', or 'auto' (meta for STTR)."),
+    runtime: str = typer.Option("auto", "--runtime", help="Which runtime is timed: auto (the one predict "
+                                "takes), torch or lite. FLOPs and parameters are the torch modules'. --sweep and "
+                                "--compare-mog time torch."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --json file."),
     json_path: str = typer.Option(None, "--json", help=JSON_HELP),
 ) -> None:
@@ -177,6 +181,10 @@ def profile(
         raise OptionError("give --weights or --arch, not both")
     if flops_on not in ("auto", "meta", "device"):
         raise OptionError(f"--flops-on must be auto, meta or device, got {flops_on!r}")
+    if runtime not in ("auto", "torch", "lite"):
+        raise OptionError(f"--runtime must be auto, torch or lite, got {runtime!r}")
+    if runtime == "lite" and (sweep or compare_mog):
+        raise OptionError("--sweep and --compare-mog time the torch modules: use --runtime auto or torch")
     if has_pair and sweep:
         raise OptionError("--sweep profiles synthetic sizes: use --size, not --pair")
     parsed = [P.parse_size(s) for s in sizes]
@@ -204,7 +212,7 @@ def profile(
         results = []
         for size in (parsed or [None]) if not has_pair else [None]:
             rec = P.profile_model(weights, arch=arch, heads=heads, size=size, pair=pair if has_pair else None,
-                                  **common)
+                                  runtime=runtime, **common)
             _print_profile(rec, out)
             results.append(rec)
         result = results[0] if len(results) == 1 else results

@@ -30,6 +30,8 @@ from stereo_unc.classical.range import (  # noqa: F401  (re-exported: the range 
     working_pair,
 )
 from stereo_unc.classical.sgbm import sgbm
+from stereo_unc.cue_hybrid import forward as cue_forward
+from stereo_unc.cue_hybrid import supported
 from stereo_unc.errors import OptionError
 from stereo_unc.inference.pipeline import is_calibrated, no_range, pipeline_for, pipeline_record
 from stereo_unc.inference.prediction import (  # noqa: F401  (re-exported: their old home)
@@ -42,8 +44,10 @@ from stereo_unc.inference.prediction import (  # noqa: F401  (re-exported: their
     guard_range,
 )
 from stereo_unc.models import api
-from stereo_unc.models.hybrid import prior_tensors
+from stereo_unc.models.cues import to_numpy
+from stereo_unc.models.hybrid import prior_tensors, sgbm_prior, sgbm_right_prior
 from stereo_unc.models.layout import use_channels_last
+from stereo_unc.models.stacks import TorchStacks
 from stereo_unc.weights import LoadedWeights, load_weights
 
 
@@ -101,6 +105,7 @@ class Predictor:
         self._levels: tuple[float, ...] = ()  # interval levels of the predict() call under way
         self._interval_s = 0.0  # seconds it spent on them
         self._keep_cues = False  # predict_cues under way: the cue head's input maps are kept
+        self._stacks: TorchStacks | None = None  # the conv stacks of a numpy_forward model
         self._kept: tuple[np.ndarray, np.ndarray] | None = None  # (cues [C,H,W], prior [H,W]) of predict_cues
         where = f"weights {self.loaded.source}"
         self.pipeline = pipeline_for(self.family, self.loaded.pipeline, photometric, where)
@@ -195,12 +200,33 @@ class Predictor:
                 kw["prior_right"] = prior[2]
             if len(prior) > 3:
                 kw["prior_alt"] = prior[3]
-        # without gradients a cue-head hybrid returns its MoG-EL parameters at 1/2 resolution, and the moments
-        # are built from them in row chunks (_band_maps): no full-resolution 4K-channel map
-        kw["mog_half"] = not torch.is_grad_enabled()
-        kw["keep_cues"] = self._keep_cues
+        if self.numpy_forward and not torch.is_grad_enabled():
+            return self._cue_forward(left_t, right_t, max_disp, prior)
         with torch.autocast("cuda", enabled=self.amp and self.device.type == "cuda"):
             return api.forward(self.model, left_t, right_t, **kw)
+
+    @property
+    def numpy_forward(self) -> bool:
+        """Whether inference runs stereo_unc.cue_hybrid.forward (a cue-head hybrid it implements): the numpy
+        forward of the lite runtime, with this model's conv stacks run by torch."""
+        if self._stacks is None and self.family == "hybrid" and supported(self.model.cfg.to_dict()):
+            self._stacks = TorchStacks(self.model)
+        return self._stacks is not None
+
+    def _cue_forward(self, left_t: torch.Tensor, right_t: torch.Tensor, max_disp: int,
+                     prior: tuple[torch.Tensor, ...] | None) -> dict[str, torch.Tensor]:
+        """:meth:`forward` without gradients of a cue-head hybrid: stereo_unc.cue_hybrid.forward on each pair of the
+        batch, its outputs (``disp``, ``prior``, ``mog_half`` at 1/2 resolution, with predict_cues ``cues``) as
+        CPU tensors [N,...]."""
+        if prior is None:
+            prior = sgbm_prior(left_t, right_t, max_disp, self.model.cfg)
+        if len(prior) < 3:  # SGBM's right-view disparity, which the cue maps read
+            prior = (*prior[:2], sgbm_right_prior(left_t, right_t, max_disp))
+        d0, valid, d_right = (to_numpy(t) for t in prior[:3])
+        lf, rf = to_numpy(left_t), to_numpy(right_t)
+        outs = [cue_forward(self.model.cfg, self._stacks, lf[i], rf[i], d0[i, 0], valid[i, 0], d_right[i, 0],
+                            keep_cues=self._keep_cues) for i in range(lf.shape[0])]
+        return {k: torch.from_numpy(np.stack([o[k] for o in outs])) for k in outs[0]}
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,

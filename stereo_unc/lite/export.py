@@ -27,56 +27,18 @@ OPSET = 17
 _TRACE_HW = {"refine": (64, 96), "unc": (64, 96), "cue": (65, 93)}
 
 
-def _wrappers(model: Any) -> dict[str, tuple[Any, int]]:
-    """The three conv stacks as modules of one input each, with their input channel counts."""
-    import torch
-
-    class Refine(torch.nn.Module):
-        """RefineUNet(x)[0]: the residual [1,1,H,W] (H, W multiples of 2^levels)."""
-
-        def __init__(self, u: torch.nn.Module) -> None:
-            super().__init__()
-            self.u = u
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return self.u(x)[0]
-
-    class Unc(torch.nn.Module):
-        """RefineUNet(x, mog_full=False)[1]: MoG-EL raw parameters at 1/2 resolution [1,4K,H/2,W/2]."""
-
-        def __init__(self, u: torch.nn.Module) -> None:
-            super().__init__()
-            self.u = u
-
-        def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return self.u(x, mog_full=False)[1]
-
-    class Cue(torch.nn.Module):
-        """CueHead.half: [1,4K(+1),ceil(H/2),ceil(W/2)] from the full-resolution cue maps (its 2x2 pooling included)."""
-
-        def __init__(self, c: torch.nn.Module) -> None:
-            super().__init__()
-            self.c = c
-
-        def forward(self, cues: torch.Tensor) -> torch.Tensor:
-            return self.c.half(cues)
-
-    return {"refine": (Refine(model.refine), model.refine.in_channels),
-            "unc": (Unc(model.unc), model.unc.in_channels),
-            "cue": (Cue(model.cue), model.cue.l1[0].in_channels)}
-
-
 def export_graphs(model: Any) -> dict[str, bytes]:
     """The ONNX bytes of each conv stack of ``model`` (a cue-head HybridStereo in NCHW layout)."""
     import torch
 
-    from stereo_unc.lite.model import check_supported
+    from stereo_unc.cue_hybrid import check_supported
+    from stereo_unc.models.stacks import conv_stacks
 
     check_supported(model.cfg.to_dict())
     out: dict[str, bytes] = {}
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for name, (net, cin) in _wrappers(model.eval()).items():
+        for name, (net, cin) in conv_stacks(model.eval()).items():
             x = torch.zeros(1, cin, *_TRACE_HW[name])
             buf = io.BytesIO()
             torch.onnx.export(net.eval(), (x,), buf, dynamo=False, opset_version=OPSET, input_names=["x"],

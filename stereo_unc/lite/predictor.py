@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from stereo_unc.calibration_args import check_calibration
+from stereo_unc.classical.census import to_float
 from stereo_unc.classical.range import search_range, working_pair
 from stereo_unc.classical.resample import bilinear_rows
 from stereo_unc.classical.sgbm import model_prior, right_disparity
@@ -23,7 +24,6 @@ from stereo_unc.errors import OptionError, WeightsError
 from stereo_unc.inference.pipeline import is_calibrated, pipeline_for, pipeline_record
 from stereo_unc.inference.prediction import Prediction, _summary, check_pair, finish_prediction
 from stereo_unc.inference.tiling import maps_maybe_banded
-from stereo_unc.lite.census import to_float
 from stereo_unc.lite.graphs import lite_spec, verify_graphs
 from stereo_unc.lite.model import LiteHybrid
 from stereo_unc.mogel_maps import moment_maps
@@ -33,7 +33,7 @@ class LitePredictor:
     """Loads a record's lite graphs once (sha256-checked); ``predict`` runs a pair (see the module docstring)."""
 
     family = "hybrid"
-    #: which predictor this is (stereo_unc.inference.run.estimate_memory sizes the lite runtime's bands by it)
+    #: which predictor this is (stereo_unc.inference.memory_plan.estimate_memory sizes the lite runtime's bands by it)
     runtime = "lite"
 
     def __init__(self, weights: str = "default", device: str = "cpu", threads: int | None = None,

@@ -21,8 +21,8 @@ RUNTIMES = ("auto", "torch", "lite")
 def lite_obstacle(weights: str, device: str = "cpu", amp: bool = False, batch: int = 1) -> str | None:
     """Why the lite runtime cannot run these options (one phrase), or None when it can. Reads the weights records
     and checks the graph files exist (their sha256 is checked when they are loaded)."""
+    from stereo_unc.cue_hybrid import UnsupportedModelError, check_supported
     from stereo_unc.lite.graphs import graph_path, lite_spec
-    from stereo_unc.lite.model import LiteUnsupportedError, check_supported
     from stereo_unc.weights import get_record
 
     if device != "cpu":
@@ -43,8 +43,8 @@ def lite_obstacle(weights: str, device: str = "cpu", amp: bool = False, batch: i
         return f"weights {rec.name!r} have no lite graphs (no [lite] table in their record)"
     try:
         check_supported(spec.config)
-    except LiteUnsupportedError as e:
-        return str(e)
+    except UnsupportedModelError as e:
+        return f"the lite runtime does not implement this model ({e})"
     missing = [g.file for g in spec.graphs.values() if graph_path(g) is None]
     if missing:
         return f"the lite graph {missing[0]} of {rec.name!r} is not installed"
@@ -67,13 +67,13 @@ def choose_runtime(runtime: str, weights: str, device: str = "cpu", amp: bool = 
 
 def lite_would_tile(predictor: Any, lefts: list[Path], opts: Any) -> bool:
     """Whether any of these left images would be run in row bands by the lite ``predictor`` under ``opts``' memory
-    budget (stereo_unc.inference.run.check_memory, from the headers only), or not fit at all. ``predict --runtime
-    auto`` then takes torch: lite needs ~2.2 KB per pixel against torch's 0.9, so its bands are smaller and pay more
-    overlap, and they may get less context than the model's overlap (2964x1988 at 4 GB: 16 bands of 128 rows with
-    144 rows of overlap, 63 s, against torch's 4 bands of 512 rows with 192, 35 s). Import time does not matter at
-    that size."""
+    budget (stereo_unc.inference.memory_plan.check_memory, from the headers only), or not fit at all.
+    ``predict --runtime auto`` then takes torch: lite needs ~2.2 KB per pixel against torch's 0.9, so its bands are
+    smaller and pay more overlap, and they may get less context than the model's overlap (2964x1988 at 4 GB: 16
+    bands of 128 rows with 144 rows of overlap, 63 s, against torch's 4 bands of 512 rows with 192, 35 s). Import
+    time does not matter at that size."""
     from stereo_unc.errors import ResourceError
-    from stereo_unc.inference.run import check_memory
+    from stereo_unc.inference.memory_plan import check_memory
 
     for left in lefts:
         try:

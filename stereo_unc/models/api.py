@@ -35,21 +35,15 @@ def forward(
     downsample: int | None = None,
     prior_right: torch.Tensor | None = None,
     prior_alt: torch.Tensor | None = None,
-    mog_half: bool = False,
-    keep_cues: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Run ``model`` on RGB tensors in [0, 1] ([N,3,H,W]); returns the model's output dict.
 
     Hybrid models take the optional SGBM prior (``prior_right``: SGBM's right-view disparity, for a cue head;
     ``prior_alt``: the comparator's disparity, for a blend with ``cue_alt = "comparator"``) and disparity range;
-    STTR takes ImageNet-normalised input (done here) and an optional attention stride. ``mog_half`` and
-    ``keep_cues``: the cue-head hybrid's inference outputs (stereo_unc.models.hybrid.HybridStereo.forward; other
-    models ignore them).
+    STTR takes ImageNet-normalised input (done here) and an optional attention stride.
     """
     if model_family(model) == "hybrid":
         kw: dict = {k: v for k, v in (("prior_right", prior_right), ("prior_alt", prior_alt)) if v is not None}
-        if getattr(model, "cue", None) is not None:
-            kw.update(mog_half=mog_half, keep_cues=keep_cues)
         return model(left, right, prior_disp=prior_disp, prior_valid=prior_valid, max_disp=max_disp, **kw)
     mean, std = IMAGENET_MEAN.to(left), IMAGENET_STD.to(left)
     kwargs = {"downsample": downsample} if downsample else {}

@@ -322,19 +322,14 @@ class HybridStereo(nn.Module):
         max_disp: int | None = None,
         prior_right: torch.Tensor | None = None,
         prior_alt: torch.Tensor | None = None,
-        *,
-        mog_half: bool = False,
-        keep_cues: bool = False,
     ) -> dict[str, torch.Tensor]:
         """``prior_right``: SGBM's right-view disparity [N,1,H,W] (NaN = none), read by the cue head
         (``cfg.cue_head``); ``prior_alt``: the blend's other end with ``cfg.cue_alt == "comparator"``
         [N,1,H,W]. Each is computed here when not given.
 
-        ``mog_half`` (inference without gradients, cue head only): return the MoG-EL parameters at the head's 1/2
-        resolution as ``mog_half`` [N,4K,ceil(H/2),ceil(W/2)] (raw, alpha floor not applied) instead of
-        ``mog_raw``, for a caller that upsamples them in row chunks (:func:`interpolate_rows`), never the whole
-        4K-channel map. ``keep_cues`` (cue head only): also return the cue head's input maps as ``cues``
-        [N,C,H,W] (stereo_unc.training.cue_fit caches them)."""
+        This is the differentiable forward (training, FGSM) of every configuration. Without gradients the torch
+        predictor runs a cue-head model through stereo_unc.cue_hybrid.forward instead, the numpy forward the lite
+        runtime runs too, with this model's conv stacks (stereo_unc.models.stacks)."""
         max_disp = int(max_disp or self.cfg.max_disp)
         n, _, h, w = left.shape
         if self.coarse is None:
@@ -404,18 +399,8 @@ class HybridStereo(nn.Module):
             mog = mog + self.head(torch.cat([x[..., :h, :w], f0[..., :h, :w], at_gamma], 1))
         k = self.cfg.K
         raw = None
-        kept: dict[str, torch.Tensor] = {}
         if self.cue is not None:
-            cue_half, cues = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
-            if keep_cues:
-                kept["cues"] = cues
-            if not torch.is_grad_enabled() and mog_half:
-                # inference (the predictor): the MoG-EL parameters stay at the head's 1/2 resolution; the
-                # predictor upsamples them row chunk by row chunk into the moments (interpolate_rows)
-                if self.cfg.cue_blend:
-                    wl = F.interpolate(cue_half[:, -1:], size=(h, w), mode="bilinear", align_corners=False)
-                    gamma = self._blend(gamma, wl, left, right, d0, valid, prior_alt, max_disp)
-                return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_half": cue_half[:, : 4 * k], **kept}
+            cue_half = self._cue_mog(left, right, d0, valid, gamma, mog, at_gamma, prior_right, max_disp)
             if not torch.is_grad_enabled():
                 # inference: upsample [blend logit (or a spare channel), MoG-EL] as one map and write gamma into
                 # channel 0, so the full-resolution output is allocated once (no concatenation copy)
@@ -440,7 +425,7 @@ class HybridStereo(nn.Module):
             else:  # inference: no second full-size copy
                 raw[:, 1 + 2 * k : 1 + 3 * k] = floored
         raw = raw.permute(0, 2, 3, 1)
-        return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw, **kept}
+        return {"disp": gamma[:, 0], "prior": d0[:, 0], "mog_raw": raw}
 
     def _blend(self, gamma: torch.Tensor, logit: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
                d0: torch.Tensor, valid: torch.Tensor, prior_alt: torch.Tensor | None, max_disp: int) -> torch.Tensor:
@@ -458,10 +443,10 @@ class HybridStereo(nn.Module):
 
     def _cue_mog(self, left: torch.Tensor, right: torch.Tensor, d0: torch.Tensor, valid: torch.Tensor,
                  gamma: torch.Tensor, mog: torch.Tensor, at_gamma: torch.Tensor, prior_right: torch.Tensor | None,
-                 max_disp: int) -> tuple[torch.Tensor, torch.Tensor]:
+                 max_disp: int) -> torch.Tensor:
         """The cue head's outputs at its 1/2 resolution (CueHead.half: MoG-EL raw parameters [N,4K,.,.] and,
         with ``cue_blend``, the blend logit last), from the classical cues and the branch's ``mog`` (raw
-        parameters, or already its log variance [N,1,H,W]); and the cue maps themselves (detached)."""
+        parameters, or already its log variance [N,1,H,W])."""
         assert self.cue is not None
         if prior_right is None:
             prior_right = sgbm_right_prior(left, right, max_disp)
@@ -471,29 +456,7 @@ class HybridStereo(nn.Module):
             log_var = from_numpy_like(np.stack([mogel_maps.log_variance(m, self.cfg.K, self.cfg.alpha_min)
                                                 for m in to_numpy(mog)])[:, None], mog)
         cues = cue_features(left, d0, valid, gamma.detach(), prior_right.to(left.dtype), at_gamma, log_var)
-        return self.cue.half(cues), cues
-
-
-#: rows per chunk where full-resolution MoG-EL maps are built piecewise (inference memory)
-ROW_CHUNK = 64
-
-
-def interpolate_rows(t: torch.Tensor, size: tuple[int, int], r0: int, r1: int) -> torch.Tensor:
-    """Rows ``r0:r1`` of ``F.interpolate(t, size, mode="bilinear", align_corners=False)`` for [N,C,h,w] ``t``
-    and any output ``size`` (H, W), computed from the input rows they read only: the width pass on those rows
-    (F.interpolate with the height unchanged, an exact copy along it), then the two-row blend with PyTorch's
-    source coordinates, ``max(0, (y + 1/2) h / H - 1/2)``. Equal to the whole upsampling to float rounding."""
-    h, hh = t.shape[-2], int(size[0])
-    ys = (np.arange(r0, r1, dtype=np.float32) + np.float32(0.5)) * np.float32(np.float32(h) / np.float32(hh))
-    src = np.maximum(ys - np.float32(0.5), np.float32(0.0))
-    i0 = np.floor(src).astype(np.int64)
-    lam = torch.from_numpy((src - i0).astype(np.float32)).to(t.device, t.dtype).view(-1, 1)
-    i1 = np.minimum(i0 + 1, h - 1)
-    a, b = int(i0[0]), int(i1[-1]) + 1
-    slab = F.interpolate(t[..., a:b, :], size=(b - a, int(size[1])), mode="bilinear", align_corners=False)
-    top = slab.index_select(-2, torch.from_numpy(i0 - a).to(t.device))
-    bottom = slab.index_select(-2, torch.from_numpy(i1 - a).to(t.device))
-    return top * (1.0 - lam) + bottom * lam
+        return self.cue.half(cues)
 
 
 def branch_log_variance(half: torch.Tensor, k: int, alpha_min: float, size: torch.Size | tuple[int, int],

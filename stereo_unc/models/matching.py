@@ -5,6 +5,7 @@ Everything here is differentiable in the disparity (bilinear sampling) but has n
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -13,7 +14,11 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 def to_grey(img: torch.Tensor) -> torch.Tensor:
-    """[N,3,H,W] RGB in [0,1] -> [N,1,H,W] luma."""
+    """[N,3,H,W] RGB in [0,1] -> [N,1,H,W] luma; without gradients on the CPU stereo_unc.classical.census.to_grey."""
+    if _no_grad(img) and img.device.type == "cpu" and img.dtype == torch.float32:
+        from stereo_unc.classical.census import to_grey as to_grey_np
+
+        return torch.from_numpy(np.stack([to_grey_np(i)[None] for i in img.numpy()]))
     w = img.new_tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)
     return (img * w).sum(1, keepdim=True)
 
@@ -24,20 +29,17 @@ def census_bits(grey: torch.Tensor, radius: int = 2, soft: float = 0.02) -> torc
     Returns [N, (2r+1)^2 - 1, H, W] in [0, 1]. The soft threshold keeps it insensitive to tiny noise in
     flat regions (a hard census flips randomly there) and makes it independent of gain and offset.
 
-    Without gradients (inference) the neighbours are copied straight into the output and transformed in
-    place: one full-size tensor instead of five (unfold, the neighbour copy, the difference, the quotient and
-    the sigmoid), bit-identical to the differentiable path.
+    Without gradients, on the CPU, this is stereo_unc.classical.census.census_bits (the one gradient-free
+    implementation, which the lite runtime runs too); the torch form below is the differentiable one (FGSM).
     """
+    if _no_grad(grey) and grey.shape[1] == 1 and grey.device.type == "cpu" and grey.dtype == torch.float32:
+        from stereo_unc.classical.census import census_bits as census_np
+
+        return torch.from_numpy(np.stack([census_np(g[0], radius, soft) for g in grey.numpy()]))
     k = 2 * radius + 1
     pad = F.pad(grey, (radius, radius, radius, radius), mode="replicate")
     n, _, h, w = grey.shape
     centre = (k * k) // 2
-    if _no_grad(grey) and grey.shape[1] == 1:
-        neigh = grey.new_empty((n, k * k - 1, h, w))
-        for j in range(k * k - 1):
-            dy, dx = divmod(j if j < centre else j + 1, k)  # unfold's channel order, the centre left out
-            neigh[:, j].copy_(pad[:, 0, dy : dy + h, dx : dx + w])
-        return neigh.sub_(grey).div_(soft).sigmoid_()
     patches = F.unfold(pad, k).view(n, k * k, h, w)
     neigh = torch.cat([patches[:, :centre], patches[:, centre + 1 :]], 1)
     return torch.sigmoid((neigh - grey) / soft)
@@ -65,10 +67,6 @@ def warp_by_disparity(feat: torch.Tensor, disp: torch.Tensor) -> tuple[torch.Ten
     return warped, inside.unsqueeze(1)
 
 
-#: Bytes of one [N, C, pixels] buffer of :func:`local_cost`'s inference path (three are reused per call).
-LOCAL_COST_CHUNK_BYTES = 4 << 20
-
-
 def local_cost(
     left_bits: torch.Tensor, right_bits: torch.Tensor, disp: torch.Tensor, offsets: torch.Tensor
 ) -> torch.Tensor:
@@ -79,13 +77,18 @@ def local_cost(
     offsets and each offset is two gathers. Returns [N, len(offsets), H, W]; positions whose match falls
     outside the right image get cost 1. Equal to bilinear ``warp_by_disparity`` with border padding.
 
-    Without gradients (inference: :func:`_local_cost_chunked`) the same arithmetic runs on chunks of
-    :data:`LOCAL_COST_CHUNK` pixels in reused buffers, and consecutive offsets share their gathers.
+    Without gradients, on the CPU, this is stereo_unc.classical.census.local_cost (the one gradient-free
+    implementation, which the lite runtime runs too); the torch form below is the differentiable one (FGSM).
     """
-    if (_no_grad(left_bits, right_bits, disp) and left_bits.dtype == right_bits.dtype == disp.dtype
-            and left_bits.shape == right_bits.shape and left_bits.device == right_bits.device == disp.device
-            and disp.shape == (left_bits.shape[0], 1, *left_bits.shape[2:])):
-        return _local_cost_chunked(left_bits, right_bits, disp, offsets)
+    offs = offsets.round().long().tolist()
+    if (_no_grad(left_bits, right_bits, disp) and left_bits.dtype == right_bits.dtype == disp.dtype == torch.float32
+            and left_bits.shape == right_bits.shape and left_bits.device.type == right_bits.device.type
+            == disp.device.type == "cpu" and disp.shape == (left_bits.shape[0], 1, *left_bits.shape[2:])):
+        from stereo_unc.classical.census import local_cost as local_cost_np
+
+        return torch.from_numpy(np.stack([
+            local_cost_np(np.ascontiguousarray(a), np.ascontiguousarray(b), np.ascontiguousarray(d[0]), offs)
+            for a, b, d in zip(left_bits.numpy(), right_bits.numpy(), disp.numpy(), strict=True)]))
     n, c, h, w = right_bits.shape
     xs = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w)
     xr = xs - disp  # [N,1,H,W]
@@ -93,7 +96,7 @@ def local_cost(
     frac = xr - x0
     x0 = x0.long()
     costs = []
-    for o in offsets.round().long().tolist():
+    for o in offs:
         i0 = x0 - o
         inside = (xr - o >= 0) & (xr - o <= w - 1)
         a = torch.gather(right_bits, 3, i0.clamp(0, w - 1).expand(n, c, h, w))
@@ -102,73 +105,6 @@ def local_cost(
         cst = (left_bits - warped).abs().mean(1, keepdim=True)
         costs.append(torch.where(inside, cst, torch.ones_like(cst)))
     return torch.cat(costs, 1)
-
-
-def _local_cost_chunked(left_bits: torch.Tensor, right_bits: torch.Tensor, disp: torch.Tensor,
-                        offsets: torch.Tensor, chunk_bytes: int = LOCAL_COST_CHUNK_BYTES) -> torch.Tensor:
-    """:func:`local_cost` without autograd, bit-identical to it, in bounded memory.
-
-    The image (pixel ``y * W + x``) is done in chunks of about ``chunk_bytes`` per [N, C, chunk] buffer: two
-    gather buffers and one interpolation buffer are reused for every offset and chunk (the differentiable
-    path allocates five full-size [N, C, H, W] tensors per offset), and the upper neighbour gathered for
-    offset ``o`` is the lower one of offset ``o + 1``, so K consecutive offsets take K + 1 gathers instead of
-    2 K. The values are the same: the gathers copy the same elements (whole rows covering the chunk), and
-    ``lerp``, the difference, ``abs`` and the channel mean are element-wise or reduce over the channels only.
-    Chunks start on multiples of 64 pixels, where a vector loop over the whole image also starts a vector:
-    ``lerp`` rounds differently in its vector and scalar loops (fused multiply-add), so a chunk that started
-    elsewhere would change the last bit of some costs.
-    """
-    n, c, h, w = right_bits.shape
-    hw = h * w
-    offs = offsets.round().long().tolist()
-    out = left_bits.new_empty((n, len(offs), h, w))
-    if not offs or out.numel() == 0:
-        return out
-    step = max(64, (int(chunk_bytes) // max(1, n * c * left_bits.element_size()) // 64) * 64)
-    if step >= hw:
-        step = hw
-    rows = min(h, -(-step // w) + 1)  # rows that one chunk of pixels can touch
-    bufs = [left_bits.new_empty((n, c, rows * w)) for _ in range(3)]  # two gathers and the interpolation
-    idx = torch.empty((n, 1, rows, w), dtype=torch.long, device=disp.device)
-    xs = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w)
-    lb = left_bits.reshape(n, c, hw)
-    flat = out.view(n, len(offs), hw)
-    for s in range(0, hw, step):
-        e = min(s + step, hw)
-        r0, r1 = s // w, -(-e // w)
-        p0, p1 = s - r0 * w, e - r0 * w  # the chunk inside the flattened rows r0..r1
-        k = r1 - r0
-        xr = xs - disp[:, :, r0:r1]
-        x0f = torch.floor(xr)
-        frac = (xr - x0f).reshape(n, 1, k * w)[..., p0:p1]
-        x0 = x0f.long()
-        xr = xr.reshape(n, 1, k * w)[..., p0:p1]
-        ix = idx[:, :, :k]
-        rb = right_bits[:, :, r0:r1]
-        held: tuple[int, int] | None = None  # (offset, buffer) of the last gather
-        for j, o in enumerate(offs):
-            if held is not None and held[0] == o - 1:  # the upper neighbour of o is the lower one of o - 1
-                b_slot = held[1]
-            else:
-                b_slot = 0
-                _gather_cols(rb, x0, o - 1, ix, bufs[0][..., : k * w].view(n, c, k, w))
-            a_slot = 1 - b_slot
-            _gather_cols(rb, x0, o, ix, bufs[a_slot][..., : k * w].view(n, c, k, w))
-            warped = torch.lerp(bufs[a_slot][..., p0:p1], bufs[b_slot][..., p0:p1], frac, out=bufs[2][..., p0:p1])
-            torch.sub(lb[..., s:e], warped, out=warped).abs_()
-            cst = flat[:, j : j + 1, s:e]
-            torch.mean(warped, 1, keepdim=True, out=cst)
-            cst.masked_fill_(~((xr - o >= 0) & (xr - o <= w - 1)), 1.0)  # NaN counts as outside, as in local_cost
-            held = (o, a_slot)
-    return out
-
-
-def _gather_cols(rb: torch.Tensor, x0: torch.Tensor, shift: int, ix: torch.Tensor, into: torch.Tensor) -> torch.Tensor:
-    """``rb`` ([N,C,R,W]) at column ``clamp(x0 - shift, 0, W - 1)`` of each pixel's row, written into ``into``;
-    ``ix`` ([N,1,R,W] long) is scratch for the indices."""
-    torch.sub(x0, shift, out=ix)
-    ix.clamp_(0, rb.shape[-1] - 1)
-    return torch.gather(rb, 3, ix.expand_as(into), out=into)
 
 
 def census_volume(left_bits: torch.Tensor, right_bits: torch.Tensor, levels: int) -> torch.Tensor:

@@ -39,6 +39,10 @@ from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
 from stereo_unc.errors import OptionError
+from stereo_unc.models.stacks import WRAPPERS, model_path
+
+#: outermost module names of the conv stacks called alone
+_STACK_ROOTS = frozenset(WRAPPERS)
 
 COUNTED = ("convolutions (incl. transposed), matrix products (mm, addmm, bmm, baddbmm; einsum lowers to them) "
            "and fused attention (scaled_dot_product_attention; CPU kernel formula added here); a multiply-add = "
@@ -82,7 +86,8 @@ def count_flops(fn: Callable[[], Any]) -> tuple[int, dict[str, int], dict[str, i
     """Run ``fn()`` under the FLOP counter (no grad).
 
     Returns (total, per module path, per op). Module paths are relative to the outermost module called
-    (``""`` is that module; its class name is stripped from ``FlopCounterMode``'s keys).
+    (``""`` is that module; its class name is stripped from ``FlopCounterMode``'s keys), or, where that is one of
+    the model's conv stacks called alone (stereo_unc.cue_hybrid.forward under torch), the model's path.
     """
     with torch.no_grad(), flop_counter() as fc:
         fn()
@@ -94,7 +99,11 @@ def count_flops(fn: Callable[[], Any]) -> tuple[int, dict[str, int], dict[str, i
     for key, ops in counts.items():
         if key == "Global":
             continue
-        _, _, rest = key.partition(".")
+        root, _, rest = key.partition(".")
+        if root in _STACK_ROOTS:  # a conv stack called alone (stereo_unc.models.stacks): the model's own path
+            if not rest:
+                continue  # the wrapper itself: the same count as the stack it wraps
+            rest = model_path(key)
         by_module[rest] = by_module.get(rest, 0) + sum(int(v) for v in ops.values())
     return int(fc.get_total_flops()), by_module, dict(by_op)
 

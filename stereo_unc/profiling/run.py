@@ -61,13 +61,15 @@ def _sgbm_prior(predictor: Any, left: np.ndarray, right: np.ndarray, md: int
 
 
 def _time_runs(predictor: Any, left: np.ndarray, right: np.ndarray, md: int, stages: list[tuple[str, str]],
-               repeats: int, warmup: int) -> tuple[list[float], dict[str, list[float]], dict[str, list[float]],
-                                                   dict[str, Any]]:
-    """``warmup`` untimed and ``repeats`` timed ``predict`` calls.
+               repeats: int, warmup: int, timed: Any = None) -> tuple[list[float], dict[str, list[float]],
+                                                                   dict[str, list[float]], dict[str, Any]]:
+    """``warmup`` untimed and ``repeats`` timed ``predict`` calls of ``timed`` (default ``predictor``, the torch
+    predictor whose modules the stage timer hooks; a lite predictor has no modules to hook).
 
     Returns (end-to-end seconds, exclusive seconds per stage path, seconds per pipeline step, peak memory).
     """
-    model = predictor.model
+    timed = predictor if timed is None else timed
+    model = predictor.model if timed is predictor else None
     cuda = predictor.device.type == "cuda"
     timer = StageTimer(model, [p for _, p in stages], cuda) if model is not None else None
     e2e: list[float] = []
@@ -78,7 +80,7 @@ def _time_runs(predictor: Any, left: np.ndarray, right: np.ndarray, md: int, sta
         return e2e, per_stage, pipeline, mem
     try:
         for _ in range(warmup):
-            predictor.predict(left, right, max_disp=md)
+            timed.predict(left, right, max_disp=md)
         with peak_memory(predictor.device) as mem:
             for _ in range(repeats):
                 if timer is not None:
@@ -86,7 +88,7 @@ def _time_runs(predictor: Any, left: np.ndarray, right: np.ndarray, md: int, sta
                 if cuda:
                     torch.cuda.synchronize(predictor.device)
                 t0 = time.perf_counter()
-                pred = predictor.predict(left, right, max_disp=md)
+                pred = timed.predict(left, right, max_disp=md)
                 if cuda:
                     torch.cuda.synchronize(predictor.device)
                 e2e.append(time.perf_counter() - t0)
@@ -105,12 +107,14 @@ def _time_runs(predictor: Any, left: np.ndarray, right: np.ndarray, md: int, sta
 
 def profile_predictor(predictor: Any, left: np.ndarray, right: np.ndarray, *, max_disp: int | None = None,
                       repeats: int = 5, warmup: int = 1, flops_device: str = "auto",
-                      model_info: dict[str, Any] | None = None, input_info: dict[str, Any] | None = None
-                      ) -> dict[str, Any]:
+                      model_info: dict[str, Any] | None = None, input_info: dict[str, Any] | None = None,
+                      timed: Any = None) -> dict[str, Any]:
     """Profile one loaded predictor on one pair (uint8 RGB [H, W, 3]); returns the record (:data:`SCHEMA`).
 
-    ``repeats`` timed runs of ``Predictor.predict`` after ``warmup`` untimed ones (``repeats=0``: FLOPs and
-    parameters only). ``max_disp`` defaults to a coarse estimate (pair) as ``predict`` makes it.
+    FLOPs and parameters are counted on the torch ``predictor``'s modules. ``repeats`` timed runs of ``predict``
+    after ``warmup`` untimed ones (``repeats=0``: FLOPs and parameters only), of ``timed`` where given (the lite
+    predictor the runtime rule chose: end-to-end and pipeline-step times, no per-module times), else of
+    ``predictor``. ``max_disp`` defaults to a coarse estimate (pair) as ``predict`` makes it.
     """
     if repeats < 0 or warmup < 0:
         raise OptionError(f"--repeats and --warmup must be >= 0, got {repeats} and {warmup}")
@@ -137,7 +141,8 @@ def profile_predictor(predictor: Any, left: np.ndarray, right: np.ndarray, *, ma
         arch_stage = architecture_stage_flops(model, family, ex_stage, h, w, stride)
     arch_total = int(round(sum(arch_stage.values()))) if model is not None else None
 
-    e2e, per_stage, pipeline, mem = _time_runs(predictor, left, right, md, stages, repeats, warmup)
+    e2e, per_stage, pipeline, mem = _time_runs(predictor, left, right, md, stages, repeats, warmup, timed)
+    runtime = (timed or predictor).describe().get("runtime", "torch")
 
     rows: list[dict[str, Any]] = []
     if model is None or (family == "hybrid" and model.cfg.prior == "sgbm"):
@@ -162,8 +167,10 @@ def profile_predictor(predictor: Any, left: np.ndarray, right: np.ndarray, *, ma
     cuda = predictor.device.type == "cuda"
     lat = {"warmup": warmup if repeats else 0, "repeats": repeats, "end_to_end": report.summary(e2e),
            "network": report.summary(pipeline.get("network", [])), "samples_s": [round(v, 6) for v in e2e],
-           "scope": "Predictor.predict on in-memory arrays (disparity range given, no file I/O); stage times "
-                    "from forward hooks" + (" with CUDA synchronisation" if cuda else "")}
+           "runtime": runtime,
+           "scope": f"predict of the {runtime} runtime on in-memory arrays (disparity range given, no file I/O); "
+                    + ("stage times from forward hooks" + (" with CUDA synchronisation" if cuda else "")
+                       if runtime == "torch" else "no per-module times (the graphs run inside cv2.dnn)")}
     med, net_med = lat["end_to_end"]["median_s"], lat["network"]["median_s"]
     ex_total = None if executed is None else int(executed["total"])
     total_params = int(sum(params.values()))
@@ -198,12 +205,14 @@ def profile_model(weights: str = "default", *, arch: str | None = None, heads: i
                   size: tuple[int, int] | None = None, pair: tuple[str, str] | None = None,
                   pair_arrays: tuple[np.ndarray, np.ndarray] | None = None, downsample: int | None = None,
                   device: str = "cpu", threads: int | None = None, repeats: int = 5, warmup: int = 1,
-                  max_disp: int | None = None, flops_device: str = "auto") -> dict[str, Any]:
+                  max_disp: int | None = None, flops_device: str = "auto", runtime: str = "torch") -> dict[str, Any]:
     """Profile ``weights`` (or the untrained architecture ``arch`` with ``heads`` MoG components).
 
     Input: ``pair`` (two image files), ``pair_arrays`` (uint8 RGB), or a synthetic pair of ``size`` (H, W),
-    default 384x1248. ``max_disp`` defaults to 192 for synthetic input, else a coarse estimate. Returns the
-    record described by :data:`SCHEMA` (see :func:`profile_predictor`).
+    default 384x1248. ``max_disp`` defaults to 192 for synthetic input, else a coarse estimate. ``runtime``
+    (``auto`` / ``torch`` / ``lite``): which runtime is timed, by the rule ``predict`` uses
+    (stereo_unc.lite.select); FLOPs and parameters are always the torch modules'. Returns the record described by
+    :data:`SCHEMA` (see :func:`profile_predictor`).
     """
     if sum(x is not None for x in (size, pair, pair_arrays)) > 1:
         raise OptionError("give either a size or a pair, not both")
@@ -211,8 +220,18 @@ def profile_model(weights: str = "default", *, arch: str | None = None, heads: i
     max_disp = _synthetic_range(max_disp, left.shape[1], info)
     predictor, minfo = load_predictor(weights, arch=arch, heads=heads, device=device, threads=threads,
                                       downsample=downsample)
+    timed = None
+    if arch is None:
+        from stereo_unc.lite.select import choose_runtime, open_predictor
+
+        chosen = choose_runtime(runtime, weights, device=device)
+        if chosen == "lite":
+            timed = open_predictor(weights, runtime, device=device, chosen=chosen, threads=threads,
+                                   downsample=downsample)
+    elif runtime == "lite":
+        raise OptionError("--runtime lite: an untrained --arch model has no lite graphs (use --runtime torch)")
     return profile_predictor(predictor, left, right, max_disp=max_disp, repeats=repeats, warmup=warmup,
-                             flops_device=flops_device, model_info=minfo, input_info=info)
+                             flops_device=flops_device, model_info=minfo, input_info=info, timed=timed)
 
 
 def _cfg_name(cfg: Any) -> str:

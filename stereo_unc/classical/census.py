@@ -1,11 +1,14 @@
-"""Grey conversion, soft census bits and the local census cost, in numpy (no torch): the numpy twins of
-stereo_unc.models.matching's to_grey / census_bits / local_cost, which stay in torch because FGSM differentiates
-the census cost with respect to both images (docs/architecture.md, "One implementation of each step").
+"""Grey conversion, the soft census transform and the local census cost, in numpy: the one gradient-free
+implementation, which the lite runtime and the torch runtime (stereo_unc.models.matching without gradients) both
+call. stereo_unc.models.matching keeps a differentiable torch form of the same arithmetic for FGSM, which
+differentiates the census cost with respect to both images; tests/test_census.py checks the two agree.
 
-Channel-first float32 arrays ``[C, H, W]`` of one image (the batch axis of the torch functions dropped).
+Channel-first float32 arrays ``[C, H, W]`` of one image.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -18,30 +21,44 @@ _LUMA = (np.float32(0.299), np.float32(0.587), np.float32(0.114))
 
 
 def to_float(img: np.ndarray) -> np.ndarray:
-    """uint8 [H,W,3] -> float32 [3,H,W] in [0, 1] (stereo_unc.inference.predictor.to_tensor)."""
+    """uint8 [H,W,3] -> float32 [3,H,W] in [0, 1]."""
     return np.ascontiguousarray(img.transpose(2, 0, 1)).astype(np.float32) / np.float32(255.0)
 
 
 def to_grey(img: np.ndarray) -> np.ndarray:
-    """[3,H,W] RGB in [0, 1] -> [H,W] luma (stereo_unc.models.matching.to_grey)."""
+    """[3,H,W] RGB in [0, 1] -> [H,W] luma (ITU-R BT.601 weights)."""
     r, g, b = _LUMA
     return img[0] * r + img[1] * g + img[2] * b
 
 
+#: rows per work item of :func:`census_bits` (one channel's block of rows stays in cache through its five passes)
+CENSUS_ROWS = 128
+
+
 def census_bits(grey: np.ndarray, radius: int = 2, soft: float = 0.02) -> np.ndarray:
     """Soft census transform of [H,W] ``grey``: ``sigmoid((neighbour - centre) / soft)`` for each neighbour of the
-    (2r+1)^2 window (replicate padding), in unfold's order with the centre left out: [(2r+1)^2 - 1, H, W]
-    (stereo_unc.models.matching.census_bits)."""
+    (2r+1)^2 window (replicate padding), row-major with the centre left out: [(2r+1)^2 - 1, H, W]. The soft
+    threshold keeps it insensitive to tiny noise in flat regions and independent of gain and offset. Blocks of
+    :data:`CENSUS_ROWS` rows of each channel run on stereo_unc.classical.parallel's threads (each element is
+    computed alone, so neither the blocks nor the thread count change a bit)."""
     k = 2 * radius + 1
     h, w = grey.shape
     pad = np.pad(grey, radius, mode="edge")
     centre = (k * k) // 2
     out = np.empty((k * k - 1, h, w), np.float32)
-    for j in range(k * k - 1):
+    soft32 = np.float32(soft)
+
+    def block(item: tuple[int, int]) -> None:
+        j, y0 = item
+        y1 = min(h, y0 + CENSUS_ROWS)
         dy, dx = divmod(j if j < centre else j + 1, k)
-        np.subtract(pad[dy : dy + h, dx : dx + w], grey, out=out[j])
-    out /= np.float32(soft)
-    return sigmoid(out, out=out)
+        o = out[j, y0:y1]
+        np.subtract(pad[dy + y0 : dy + y1, dx : dx + w], grey[y0:y1], out=o)
+        o /= soft32
+        sigmoid(o, out=o)
+
+    map_chunks(block, [(j, y0) for j in range(k * k - 1) for y0 in range(0, h, CENSUS_ROWS)])
+    return out
 
 
 def sigmoid(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -53,11 +70,11 @@ def sigmoid(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return np.reciprocal(y, out=y)
 
 
-def local_cost(left_bits: np.ndarray, right_bits: np.ndarray, disp: np.ndarray, offsets: range) -> np.ndarray:
+def local_cost(left_bits: np.ndarray, right_bits: np.ndarray, disp: np.ndarray, offsets: Sequence[int]) -> np.ndarray:
     """Census cost at disparities ``disp + o`` for each integer offset ``o``: mean over the bits of
     ``|bits_l - bits_r(x - d - o)|`` with the right bits interpolated linearly along x (one floor and one weight for
-    every offset), cost 1 where ``x - d - o`` falls outside ``[0, W - 1]`` (or is NaN): [len(offsets), H, W]
-    (stereo_unc.models.matching.local_cost, i.e. bilinear ``warp_by_disparity`` with border padding). Consecutive
+    every offset), cost 1 where ``x - d - o`` falls outside ``[0, W - 1]`` (or is NaN): [len(offsets), H, W] (equal
+    to a bilinear warp with border padding). Consecutive
     offsets share their gathers (the upper neighbour of ``o`` is the lower one of ``o - 1``); chunks of pixels
     run on stereo_unc.classical.parallel's threads."""
     c, h, w = right_bits.shape
