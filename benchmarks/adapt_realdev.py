@@ -3,6 +3,11 @@ report default vs adapted on that kind's validation pairs (the fixed split of do
 
     python benchmarks/adapt_realdev.py road --root ../shared/data/real-dev --minutes 25 --work /tmp/adapt_road
     python benchmarks/adapt_realdev.py indoor --root ../shared/data/real-dev --minutes 20 --work /tmp/adapt_indoor
+    python benchmarks/adapt_realdev.py road --no-gt --root ../shared/data/real-dev --minutes 15 --work /tmp/a_road_nogt
+
+``--no-gt``: adapt reads no GT (self-supervised, stereo_unc.training.adapt_selfsup); the GT of the held-out pairs
+is read afterwards, by this script only, to score the result. Every table has SGBM's row beside the default and
+the adapted weights (SGBM's disparity; its Spearman / AUSE are those of its left-right check, "SGBM + LR").
 
 ``road``: the 31 KITTI 2015 frames in the kitti2015 layout; adapt's own default split (every 4th frame held out)
 is exactly real-dev's KITTI validation split (7 frames). ``indoor``: the 17 Middlebury 2005 + 2006 third-size
@@ -41,8 +46,8 @@ def indoor_pairs(root: Path) -> tuple[list[Any], str, tuple[str, ...]]:
     return sorted(samples, key=lambda s: s.name), "middlebury2006", val
 
 
-def table(report: dict[str, Any]) -> str:
-    """The held-out comparison as a markdown table."""
+def table(report: dict[str, Any], rows_of: tuple[str, ...] = ("base", "adapted")) -> str:
+    """The held-out comparison as a markdown table (GT metrics of ``report[label]["summary"]``)."""
     from stereo_unc.training.adapt import ROW_KEYS
 
     def f(v: Any, k: str) -> str:
@@ -52,7 +57,7 @@ def table(report: dict[str, Any]) -> str:
             "spearman", "ause_epe") else f"{v:.2f}"
 
     rows = ["| weights | " + " | ".join(ROW_KEYS) + " |", "|---" * (len(ROW_KEYS) + 1) + "|"]
-    for label in ("base", "adapted"):
+    for label in rows_of:
         s = report[label]["summary"]
         rows.append(f"| {label} | " + " | ".join(f(s[k], k) for k in ROW_KEYS) + " |")
     b, a = report["base"]["summary"], report["adapted"]["summary"]
@@ -60,6 +65,17 @@ def table(report: dict[str, Any]) -> str:
         f"{100 * (a[k] - b[k]) / b[k]:+.1f}" if b[k] not in (None, 0) and a[k] is not None else "-"
         for k in ROW_KEYS) + " |")
     return "\n".join(rows)
+
+
+def unsup_table(report: dict[str, Any]) -> str:
+    """adapt's own no-GT report on the held-out pairs (stereo_unc.training.adapt_selfsup) as a markdown table."""
+    rows = ["| weights | reconstruction error (grey levels) | census cost | left-right consistent % | match inside % |",
+            "|---|---|---|---|---|"]
+    for label in ("base", "adapted"):
+        s = report[label]["summary"]
+        rows.append(f"| {label} | {s['recon_l1']:.2f} | {s['census']:.4f} | {s['lr_consistent']:.1f} | "
+                    f"{s['inside']:.1f} |")
+    return "adapt's report without GT (held-out pairs):\n\n" + "\n".join(rows)
 
 
 def per_pair(report: dict[str, Any]) -> str:
@@ -108,18 +124,34 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lr", type=float, default=AdaptConfig.lr)
     ap.add_argument("--tag", default="", help="suffix of the results file (adapt_<case><tag>.md)")
     ap.add_argument("--overwrite", action="store_true", help="replace existing results files")
+    ap.add_argument("--no-gt", action="store_true", help="adapt without reading GT (scored with GT afterwards)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     samples, key, val = (road_pairs if a.case == "road" else indoor_pairs)(a.root)
-    cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr)
+    cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr, gt="off" if a.no_gt else "auto")
     out = a.work / f"{a.case}{a.tag}.pt"
     res = adapt(samples, out, cfg, key, overwrite=True, keep_state=True,
                 log=lambda m: print(m, flush=True), source={"benchmark": f"adapt_realdev.py {a.case}"})
     rep = res.report
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.adapt import score_pairs
+
+    held = [s for s in samples if s.name in set(rep["held_out"])]
+    scored = {"sgbm": score_pairs(Predictor("sgbm"), held, key)}
+    if a.no_gt:  # adapt read no GT: this script scores both with the held-out GT
+        cand = res.out if res.written else Path(res.info["candidate"])
+        scored.update(base=score_pairs(Predictor(cfg.base), held, key), adapted=score_pairs(Predictor(str(cand)), held,
+                                                                                           key))
+        unsup = rep
+    else:
+        scored.update(base=rep["base"], adapted=rep["adapted"])
+        unsup = None
     cmd = "python benchmarks/adapt_realdev.py " + " ".join(sys.argv[1:] if argv is None else argv)
     fit = rep["fit"]
+    gt_note = ("without GT: adapt read none; the held-out GT was read afterwards by this script to score"
+               if a.no_gt else "with GT")
     text = "\n".join([
-        f"# stereo-unc adapt on real-dev: {a.case} (with GT)", "",
+        f"# stereo-unc adapt on real-dev: {a.case} ({gt_note})", "",
         f"Command: `{cmd}`", "",
         f"Held-out pairs ({len(rep['held_out'])}): {', '.join(rep['held_out'])}. "
         f"Fit pairs: {len(rep['split']['fit'])}; selection / calibration pairs: {', '.join(rep['split']['select'])}.",
@@ -131,9 +163,13 @@ def main(argv: list[str] | None = None) -> None:
         "Pooled over the held-out pixels (KITTI-style definitions as `eval` uses for generic folders: EPE, bad-t = "
         "|err| > t px, D1 = devkit rule); `_mean` = mean over pairs; Spearman(total, |err|) and AUSE-EPE: mean "
         "over pairs; coverage of the 68 / 95 % intervals pooled over pixels.", "",
-        table(rep), "", rep["verdict"] + ("; written." if res.written else "; not written."), "",
-        blend_ceiling(A_state(out) / "cache"), "",
-        per_pair(rep), "",
+        table(scored, ("sgbm", "base", "adapted")), "",
+        "sgbm: `--weights sgbm` (EPE / bad-t / D1 of SGBM; Spearman / AUSE of its left-right check, SGBM + LR; no "
+        "predictive distribution, so no coverage).", "",
+        rep["verdict"] + ("; written." if res.written else "; not written."), "",
+        *([unsup_table(unsup), ""] if unsup else []),
+        *([] if a.no_gt else [blend_ceiling(A_state(out) / "cache"), ""]),
+        per_pair(scored), "",
         "Selection history (selection pairs): " + json.dumps(
             [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in h.items()} for h in fit["history"]]),
         ""])
@@ -141,7 +177,8 @@ def main(argv: list[str] | None = None) -> None:
     from stereo_unc.io.atomic import atomic_write_text
 
     atomic_write_text(RESULTS / f"adapt_{a.case}{a.tag}.md", text, overwrite=a.overwrite)
-    atomic_write_text(RESULTS / f"adapt_{a.case}{a.tag}.json", json.dumps(rep, indent=1, default=float),
+    atomic_write_text(RESULTS / f"adapt_{a.case}{a.tag}.json", json.dumps({**rep, "scored_with_gt": scored}, indent=1,
+                                                                         default=float),
                       overwrite=a.overwrite)
     print(text)
 

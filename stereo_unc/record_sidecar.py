@@ -145,15 +145,19 @@ def adapted_record(out: Path, digest: str, base: Any, model: Any, report: dict[s
         licence, pipeline, base_name = "same as the base weights", None, base.source
     cfg = {k: v for k, v in load_safely(out)["model_config"].items() if v is not None}
     b, a = report["base"]["summary"], report["adapted"]["summary"]
+    selfsup = report.get("mode") == "self-supervised"
+    what = ("refit without GT (photometric; the base calibration kept)" if selfsup else
+            "and calibration refit with GT")
     rec: dict[str, Any] = {
         "name": out.stem, "kind": "network", "default": False,
-        "description": (f"{base_name} with its cue head and calibration refit on the user's pairs by stereo-unc "
+        "description": (f"{base_name} with its cue head {what} on the user's pairs by stereo-unc "
                         f"adapt ({len(report['split']['fit'])} fit, {len(report['split']['select'])} select, "
                         f"{len(report['held_out'])} held out). {report['verdict']}."),
         "licence": licence, "architecture": "hybrid-sgbm", "file": out.name, "sha256": digest,
         "size_bytes": out.stat().st_size, "params": sum(p.numel() for p in model.parameters()),
         "config": cfg,
-        "adapt": {"base": base_name, "base_sha256": base.sha256, "split_rule": report["split"]["rule"],
+        "adapt": {"base": base_name, "base_sha256": base.sha256, "mode": report.get("mode", "gt"),
+                  "split_rule": report["split"]["rule"],
                   "fit_pairs": report["split"]["fit"], "select_pairs": report["split"]["select"],
                   "held_out": report["held_out"], "seed": report["seed"], "steps": report["fit"]["steps"],
                   "best_step": report["fit"]["best_step"], "fit_minutes": report["fit"]["fit_minutes"],

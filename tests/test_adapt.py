@@ -188,3 +188,93 @@ def test_bad_layout_and_too_few_pairs_are_one_line_errors(pairs: Path, tmp_path:
                 "right/p[01].png", "--gt", "gt/p[01].pfm", "-o", str(tmp_path / "x.pt")])
     err = capsys.readouterr().err
     assert rc == 9 and "at least 3 pairs" in err and err.count("\n") == 1
+
+
+def test_cost_at_interpolates_the_census_window_and_stops_at_its_ends() -> None:
+    from stereo_unc.training.adapt_selfsup import cost_at
+
+    costs = torch.tensor([[0.9], [0.5], [0.1], [0.3], [0.7]])  # offsets -2..2 around gamma
+    at = [float(cost_at(costs, torch.tensor([d]), 2)) for d in (-2.0, -0.5, 0.0, 0.25, 2.0, 5.0, -7.0)]
+    assert at == pytest.approx([0.9, 0.3, 0.1, 0.15, 0.7, 0.7, 0.9])
+    d = torch.tensor([0.6], requires_grad=True)
+    cost_at(costs, d, 2).sum().backward()
+    assert float(d.grad) == pytest.approx(0.2)  # the slope between offsets 0 and 1
+
+
+def test_self_supervised_loss_moves_the_blend_towards_the_better_match() -> None:
+    """Where the census cost is low at SGBM's kept match and high at gamma, the photometric loss pushes the blend
+    weight towards the kept match (and the reverse), starting from a head that blends half way."""
+    from stereo_unc.classical.cues import N_BASE_CUES
+    from stereo_unc.models.cues import CueHead
+    from stereo_unc.training.adapt_selfsup import self_loss
+    from stereo_unc.training.cue_fit import CachedScene
+
+    h, w, r, k = 16, 24, 2, 2
+    rng = np.random.default_rng(0)
+    cues = rng.normal(0, 0.1, (N_BASE_CUES + 2 * r + 2, h, w)).astype(np.float16)
+    cues[4] = 0.0  # no SGBM validity: the blend's other end is the devkit fill of d0 (here gamma - 1 everywhere)
+    gamma = np.full((h, w), 8.0, np.float32)
+    d0 = np.full((h, w), 7.0, np.float32)
+    for j, o in enumerate(range(-r, r + 1)):  # cost lowest at gamma - 1 on the left half, at gamma on the right
+        cues[N_BASE_CUES + j, :, : w // 2] = abs(o + 1) / 2
+        cues[N_BASE_CUES + j, :, w // 2 :] = abs(o) / 2
+    s = CachedScene(A.KIND, "s", cues, gamma, np.full((h, w), np.inf, np.float32), {}, d0)
+    s.alt = d0  # the blend's other end, as cue_fit.alt_of would derive it
+    torch.manual_seed(0)
+    head = CueHead(cues.shape[0], k, 4, blend=True)
+    teacher = CueHead(cues.shape[0], k, 4, blend=True)
+    teacher.load_state_dict(head.state_dict())
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    for _ in range(60):
+        opt.zero_grad()
+        self_loss(head, teacher, s, rng, (h, w), h * w, k, r, 0.0, 0.0).backward()
+        opt.step()
+    with torch.no_grad():
+        logit = torch.nn.functional.interpolate(head.half(torch.from_numpy(cues.astype(np.float32))[None]),
+                                                size=(h, w), mode="bilinear")[0, 4 * k]
+    left, right = float(logit[:, 2 : w // 2 - 2].mean()), float(logit[:, w // 2 + 2 : -2].mean())
+    assert left < 0 < right  # sigmoid(logit) is the weight of gamma
+
+
+def test_mixed_gt_is_refused_and_no_gt_is_chosen_when_none_has_it() -> None:
+    class S:
+        def __init__(self, name: str, gt: bool) -> None:
+            self.name, self.parts = name, {"gt"} if gt else set()
+
+        def has(self, part: str) -> bool:
+            return part in self.parts
+
+    assert A.uses_gt([S("a", True), S("b", True)]) and not A.uses_gt([S("a", False), S("b", False)])
+    assert not A.uses_gt([S("a", True), S("b", True)], "off")
+    with pytest.raises(DatasetError, match="1 of 2 pair"):
+        A.uses_gt([S("a", True), S("b", False)])
+    with pytest.raises(DatasetError, match="no GT"):
+        A.uses_gt([S("a", False)], "on")
+    with pytest.raises(OptionError):
+        A.uses_gt([S("a", True)], "sometimes")
+
+
+def test_adapt_without_gt_keeps_the_calibration_and_reports_without_gt(pairs: Path, tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    """``--no-gt`` on pairs that have GT: nothing reads it (the cache holds no GT), the base calibration is kept,
+    the report has the no-GT scores, and a written record says how it was adapted."""
+    from stereo_unc.weights import load_weights
+
+    out = tmp_path / "nogt.pt"
+    logs = tmp_path / "r.json"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(A, "MIN_FIT_SECONDS", 2.0)
+        mp.setattr("stereo_unc.data.datasets.Sample.gt", property(lambda self: pytest.fail("GT was read")))
+        rc = _main(_args(pairs, out, "--no-gt", "--keep-state", "--json", str(logs)))
+    rep = json.loads(logs.read_text())
+    assert rep["mode"] == "self-supervised" and rc in (0, 10)
+    for side in ("base", "adapted"):
+        s = rep[side]["summary"]
+        assert set(s) == {"recon_l1", "census", "lr_consistent", "inside"}
+        assert 0 <= s["lr_consistent"] <= 100 and s["recon_l1"] >= 0 and 0 < s["census"] < 1
+    base = load_weights("default").model.cfg
+    assert rep["calibration"]["scale"] == base.calibration_scale and rep["calibration"]["fitted"] is False
+    assert "no GT" in capsys.readouterr().out
+    if rc == 0:
+        rec = (tmp_path / "nogt.toml").read_text()
+        assert 'mode = "self-supervised"' in rec and "without GT" in rec

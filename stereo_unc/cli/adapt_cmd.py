@@ -1,5 +1,5 @@
-"""``stereo-unc adapt``: fit the default's cue head and calibration to the user's own pairs (with GT) and report,
-on pairs held out from the fit, whether it beats the default (stereo_unc.training.adapt)."""
+"""``stereo-unc adapt``: fit the default's cue head (and, with GT, its calibration) to the user's own pairs and
+report, on pairs held out from the fit, whether it beats the default (stereo_unc.training.adapt)."""
 
 from __future__ import annotations
 
@@ -26,7 +26,18 @@ def report_table(report: dict[str, Any]) -> Any:
     from rich.table import Table
 
     from stereo_unc.training.adapt import ROW_KEYS
+    from stereo_unc.training.adapt_selfsup import SELF_KEYS
 
+    if report.get("mode") == "self-supervised":
+        t = Table(title=f"held-out pairs ({len(report['held_out'])}), no GT: base vs adapted")
+        t.add_column("weights", no_wrap=True)
+        for h in ("reconstruction error (grey levels)", "census cost", "left-right consistent %",
+                  "match inside %"):
+            t.add_column(h, justify="right")
+        for label in ("base", "adapted"):
+            s = report[label]["summary"]
+            t.add_row(label, *[f"{s[k]:.4f}" if k == "census" else f"{s[k]:.2f}" for k in SELF_KEYS])
+        return t
     heads = {"EPE": "EPE px", "bad-1": "bad-1 %", "bad-2": "bad-2 %", "bad-3": "bad-3 %", "D1": "D1 %",
              "EPE_mean": "EPE mean", "bad-3_mean": "bad-3 mean", "spearman": "Spearman", "ause_epe": "AUSE",
              "cov68": "cov68 %", "cov95": "cov95 %"}
@@ -62,15 +73,18 @@ def adapt_cmd(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing -o (and its record, --json)."),
     fresh: bool = typer.Option(False, "--fresh", help="Discard the saved state beside -o and start over."),
     keep_state: bool = typer.Option(False, "--keep-state", help="Keep OUT.adapt/ (caches, checkpoint) after a write."),
+    no_gt: bool = typer.Option(False, "--no-gt", help="Adapt without reading any GT, even where the layout has it "
+                               "(self-supervised: the census cost of the left view against the right one; the base "
+                               "calibration is kept). Pairs without any GT are adapted this way anyway."),
 ) -> None:
-    """Fit the model to your camera: refit the cue head and the calibration on your pairs with GT, report default
-    vs adapted on held-out pairs, and write the adapted weights only when they are not worse."""
+    """Fit the model to your camera: refit the cue head (and, with GT, the calibration) on your pairs, report
+    default vs adapted on held-out pairs, and write the adapted weights only when they are not worse."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from stereo_unc.errors import OptionError
     from stereo_unc.evaluation.dataset_spec import DatasetSpec, open_samples
-    from stereo_unc.training.adapt import AdaptConfig, adapt, split_pairs
+    from stereo_unc.training.adapt import AdaptConfig, adapt, split_pairs, uses_gt
 
     spec = DatasetSpec(dataset, root, resolution=resolution, left=left, right=right, gt=gt, gt_format=gt_format,
                        gt_scale=gt_scale)
@@ -80,8 +94,10 @@ def adapt_cmd(
         raise OptionError(f"--threads must be >= 1, got {threads}")
     samples = open_samples(spec)
     names = tuple(v.strip() for v in (val or "").split(",") if v.strip())
-    cfg = AdaptConfig(minutes=minutes, seed=seed, val_every=val_every, val=names, base=base, threads=threads)
+    cfg = AdaptConfig(minutes=minutes, seed=seed, val_every=val_every, val=names, base=base, threads=threads,
+                      gt="off" if no_gt else "auto")
     split_pairs([s.name for s in samples], val_every, names)  # too few pairs / bad --val: refused before any work
+    uses_gt(samples, cfg.gt)  # a mix of pairs with and without GT: refused before any work
     con = Console(stderr=True)
     source = {"dataset": key, "root": root, "pairs": len(samples),
               **{k: v for k, v in (("left", left), ("right", right), ("gt", gt), ("resolution", resolution)) if v}}

@@ -1,4 +1,5 @@
-"""``stereo-unc adapt``: refit the base model's cue head and calibration on a user's own pairs with GT.
+"""``stereo-unc adapt``: refit the base model's cue head and calibration on a user's own pairs, with GT or
+without (stereo_unc.training.adapt_selfsup).
 
 What is fitted: the classical-cue head of the base weights (stereo_unc.models.cues.CueHead, 34.6 k parameters
 in the default: the per-pixel blend between the refinement's answer and SGBM's kept matches, and the MoG-EL
@@ -78,6 +79,12 @@ class AdaptConfig:
     select_rule: str = "epe-not-worse"
     checkpoint_seconds: float = 60.0
     threads: int = 1
+    #: "auto": with GT when every pair has it, without when none has; "off": never read GT (self-supervised,
+    #: stereo_unc.training.adapt_selfsup); "on": every pair must have GT
+    gt: str = "auto"
+    #: without GT: weight of the distillation of the MoG-EL outputs, and of the blend logit, to the base head's
+    w_unc: float = 1.0
+    w_logit: float = 0.01
 
 
 @dataclass
@@ -133,6 +140,22 @@ def split_pairs(names: Sequence[str], val_every: int = 4, val: Sequence[str] = (
     fit = [i for i in rest if i not in set(select)]
     rule += f"; of the others every {SELECT_EVERY}th selects the step and fits the calibration"
     return Split(fit, select, held, rule)
+
+
+def uses_gt(samples: Sequence[Any], gt: str = "auto") -> bool:
+    """Whether :func:`adapt` fits with GT (AdaptConfig.gt): "on" needs GT for every pair, "off" reads none, "auto"
+    takes GT when every pair has it and none when no pair has; refuses (one line) a bad value or a mix."""
+    if gt not in ("auto", "on", "off"):
+        raise OptionError(f"--gt-mode must be auto, on or off, got {gt!r}")
+    if gt == "off":
+        return False
+    missing = [s.name for s in samples if not s.has("gt")]
+    if not missing:
+        return True
+    if gt == "auto" and len(missing) == len(samples):
+        return False
+    raise DatasetError(f"{len(missing)} of {len(samples)} pair(s) have no GT ({', '.join(missing[:3])}): give GT "
+                       "for every pair, or adapt without reading it (--no-gt)")
 
 
 def state_dir(out: str | Path) -> Path:
@@ -196,9 +219,10 @@ def _digest(obj: Any) -> str:
 
 
 def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any, base_sha: str, cache: Path,
-                progress: Progress | None = None, log: Log | None = None) -> list[Any]:
+                progress: Progress | None = None, log: Log | None = None, use_gt: bool = True) -> list[Any]:
     """Cached base-model passes (stereo_unc.training.cue_fit.CachedScene) of the pairs ``idx``; existing cache
-    files of the same base weights are reused (an interrupted run resumes here)."""
+    files of the same base weights are reused (an interrupted run resumes here). ``use_gt`` False: the GT is not
+    read (the cache's GT map is all unknown)."""
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.cue_fit import cache_scene, load_cached, save_cached
     from stereo_unc.weights import LoadedWeights
@@ -207,12 +231,12 @@ def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any
     out = []
     for n, i in enumerate(idx):
         s = samples[i]
-        path = cache / f"{_digest([base_sha, s.name, str(s.left_path)])}.npz"
+        path = cache / f"{_digest([base_sha, s.name, str(s.left_path), use_gt])}.npz"
         if path.is_file():
             out.append(load_cached(path))
         else:
             t = time.perf_counter()
-            gt = s.gt
+            gt = s.gt if use_gt else np.full(s.left.shape[:2], np.inf, np.float32)
             if gt is None:
                 raise DatasetError(f"pair {s.name} has no GT: adapt with GT needs GT for every pair it fits on")
             c = cache_scene(pr, s.left, s.right, gt, _max_disp(s, key), KIND, s.name)
@@ -250,11 +274,13 @@ def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int,
 
 def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Tensor], k: int, width: int,
              alpha_min: float, cfg: AdaptConfig, ckpt: Path, plan_id: str, budget_s: float,
-             progress: Progress | None = None, log: Log | None = None) -> tuple[Any, dict[str, Any]]:
+             progress: Progress | None = None, log: Log | None = None,
+             radius: int | None = None) -> tuple[Any, dict[str, Any]]:
     """Train a blending cue head from ``init`` on crops of the ``fit`` scenes for ``budget_s`` seconds of
     fitting in all (time spent before an interrupt counts) or ``max_steps``, resuming from ``ckpt`` when it
     belongs to the same plan; returns the best head on the ``select`` scenes (the initial head is step 0; with no
-    selection scenes the last step) and the history."""
+    selection scenes the last step) and the history. ``radius`` (the model's census window, given without GT):
+    the self-supervised loss and selection of stereo_unc.training.adapt_selfsup instead of GT's."""
     from stereo_unc.io.checkpoint import save_atomic
     from stereo_unc.models.cues import CueHead
     from stereo_unc.training.cue_fit import score
@@ -277,9 +303,27 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
             if log:
                 log(f"resumed the fit at step {step} ({spent / 60:.1f} min spent)")
 
+    selfsup = radius is not None
+    if selfsup:
+        from stereo_unc.training import adapt_selfsup as ss
+
+        teacher = CueHead(int(fit[0].cues.shape[0]), k, width, blend=True)
+        teacher.load_state_dict(init)
+        teacher.eval()
+
+    def loss(s: Any) -> torch.Tensor:
+        if selfsup:
+            return ss.self_loss(head, teacher, s, rng, (cfg.crop_h, cfg.crop_w), cfg.max_pixels, k, int(radius),
+                                cfg.w_unc, cfg.w_logit)
+        return _loss(head, s, rng, cfg, k, alpha_min)
+
     def evaluate_select() -> float:
-        """The step's selection score; NaN (never chosen) when its EPE on the selection pairs is above the
+        """The step's selection score; with GT NaN (never chosen) when its EPE on the selection pairs is above the
         starting head's: a step may trade ranking for accuracy only where the disparity does not get worse."""
+        if selfsup:
+            sc = ss.selection_score(head, select, k, alpha_min, int(radius))
+            hist.append({"step": step, "selection": sc["selection"], "census_cost": sc["census_cost"]})
+            return float(sc["selection"])
         sc = score(head, select, k, alpha_min)
         m = sc["mean"].get(KIND, {})
         hist.append({"step": step, "selection": sc["selection"], **{x: m.get(x) for x in
@@ -305,8 +349,7 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
     while step < cfg.max_steps and time.time() - t0 < budget:
         step += 1
         opt.zero_grad()
-        total = sum(_loss(head, fit[int(rng.integers(len(fit)))], rng, cfg, k, alpha_min)
-                    for _ in range(cfg.batch)) / cfg.batch
+        total = sum(loss(fit[int(rng.integers(len(fit)))]) for _ in range(cfg.batch)) / cfg.batch
         total.backward()
         torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
         opt.step()
@@ -440,10 +483,7 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     if len(set(names)) != len(names):
         raise DatasetError("adapt needs distinct pair names; the dataset repeats some")
     sp = split_pairs(names, cfg.val_every, cfg.val)
-    missing = [samples[i].name for i in sp.fit + sp.select + sp.held if not samples[i].has("gt")]
-    if missing:
-        raise DatasetError(f"{len(missing)} pair(s) have no GT ({', '.join(missing[:3])}): adapt needs GT for every "
-                           "pair (adaptation without GT is not available)")
+    use_gt = uses_gt(samples, cfg.gt)
     torch.set_num_threads(cfg.threads)
     import cv2
 
@@ -460,11 +500,20 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     (sd / "plan.json").write_text(json.dumps(plan, indent=1))
     if log:
         log(f"{len(sp.fit)} pairs to fit, {len(sp.select)} to select the step and calibrate, {len(sp.held)} held out")
-    cached = cache_pairs(samples, sp.fit + sp.select, key, model, lw.sha256, sd / "cache", progress, log)
+    if log and not use_gt:
+        log("no GT read: the cue head learns from the census cost of the left view against the right one; the "
+            "base calibration is kept")
+    cached = cache_pairs(samples, sp.fit + sp.select, key, model, lw.sha256, sd / "cache", progress, log, use_gt)
     fit_sc, sel_sc = cached[: len(sp.fit)], cached[len(sp.fit):]
     head, info = fit_head(fit_sc, sel_sc, model.cue.state_dict(), k, width, alpha_min, cfg, sd / "fit.pt", plan_id,
-                          max(deadline - time.time(), MIN_FIT_SECONDS), progress, log)
-    cal = calibrate(head, sel_sc or fit_sc, k, alpha_min, cfg.seed)
+                          max(deadline - time.time(), MIN_FIT_SECONDS), progress, log,
+                          radius=None if use_gt else int(model.cfg.radius))
+    if use_gt:
+        cal = calibrate(head, sel_sc or fit_sc, k, alpha_min, cfg.seed)
+    else:
+        from stereo_unc.training.adapt_selfsup import kept_calibration
+
+        cal = kept_calibration(model)
     cand = sd / "candidate.pt"
     meta = {"adapt": {"base": cfg.base, "base_sha256": lw.sha256, "split": sp.to_dict(names),
                       "calibration": cal.to_dict(), "fit": {**asdict(cfg), **{x: info[x] for x in
@@ -472,10 +521,20 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
                                                                               "fit_minutes")}}}}
     digest = export(model, head, cal, cand, meta, getattr(lw, "pipeline", None))
     held = [samples[i] for i in sp.held]
-    rep_base = score_pairs(Predictor(cfg.base, threads=cfg.threads), held, key, progress, "base")
-    rep_new = score_pairs(Predictor(str(cand), threads=cfg.threads), held, key, progress, "adapted")
-    ok, sentence = verdict(rep_base, rep_new)
-    report = {"held_out": [s.name for s in held], "base": rep_base, "adapted": rep_new, "better": ok,
+    if use_gt:
+        rep_base = score_pairs(Predictor(cfg.base, threads=cfg.threads), held, key, progress, "base")
+        rep_new = score_pairs(Predictor(str(cand), threads=cfg.threads), held, key, progress, "adapted")
+        ok, sentence = verdict(rep_base, rep_new)
+    else:
+        from stereo_unc.training.adapt_selfsup import self_verdict, unsupervised_scores
+
+        rep_base = unsupervised_scores(Predictor(cfg.base, threads=cfg.threads), held,
+                                       lambda s: _max_disp(s, key), progress, "base")
+        rep_new = unsupervised_scores(Predictor(str(cand), threads=cfg.threads), held,
+                                      lambda s: _max_disp(s, key), progress, "adapted")
+        ok, sentence = self_verdict(rep_base, rep_new)
+    report = {"mode": "gt" if use_gt else "self-supervised", "held_out": [s.name for s in held],
+              "base": rep_base, "adapted": rep_new, "better": ok,
               "verdict": sentence, "split": sp.to_dict(names), "calibration": cal.to_dict(),
               "fit": {x: info[x] for x in ("steps", "best_step", "best_selection", "fit_minutes", "history")},
               "base_weights": {"spec": cfg.base, "sha256": lw.sha256}, "seed": cfg.seed,
