@@ -5,6 +5,13 @@ report default vs adapted on that kind's validation pairs (the fixed split of do
     python benchmarks/adapt_realdev.py indoor --root ../shared/data/real-dev --minutes 20 --work /tmp/adapt_indoor
     python benchmarks/adapt_realdev.py road --no-gt --root ../shared/data/real-dev --minutes 15 --work /tmp/a_road_nogt
 
+    python benchmarks/adapt_realdev.py oakd --root DIR --minutes 5 --work /tmp/a_oakd
+
+``oakd``: the 12 OAK-D pairs the ``stereodemo`` package ships (a camera the default never saw; no GT), in a folder
+``DIR`` of ``NAME_left.png`` / ``NAME_right.png`` (``pip download stereodemo --no-deps`` and unzip
+``stereodemo/datasets/oak-d/``): adapt without GT, every 4th pair held out; the table has the no-GT scores of
+SGBM, the default and the adapted weights, and ``--panels`` writes the held-out pairs' panels.
+
 ``--no-gt``: adapt reads no GT (self-supervised, stereo_unc.training.adapt_selfsup); the GT of the held-out pairs
 is read afterwards, by this script only, to score the result. Every table has SGBM's row beside the default and
 the adapted weights (SGBM's disparity; its Spearman / AUSE are those of its left-right check, "SGBM + LR").
@@ -44,6 +51,13 @@ def indoor_pairs(root: Path) -> tuple[list[Any], str, tuple[str, ...]]:
                for s in open_samples(DatasetSpec(y, root / y))]
     val = tuple(s.name for s in split(root)["val"] if s.kind == "middlebury")
     return sorted(samples, key=lambda s: s.name), "middlebury2006", val
+
+
+def oakd_pairs(root: Path) -> tuple[list[Any], str, tuple[str, ...]]:
+    """The OAK-D pairs as a generic layout (no GT)."""
+    from stereo_unc.evaluation.dataset_spec import DatasetSpec, open_samples
+
+    return open_samples(DatasetSpec("generic", root, left="*_left.png", right="*_right.png")), "generic", ()
 
 
 def table(report: dict[str, Any], rows_of: tuple[str, ...] = ("base", "adapted")) -> str:
@@ -116,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     from stereo_unc.training.adapt import state_dir as A_state
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("case", choices=("road", "indoor"))
+    ap.add_argument("case", choices=("road", "indoor", "oakd"))
     ap.add_argument("--root", required=True, type=Path)
     ap.add_argument("--work", required=True, type=Path, help="folder for the adapted weights and adapt's state")
     ap.add_argument("--minutes", type=float, default=25.0)
@@ -125,8 +139,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tag", default="", help="suffix of the results file (adapt_<case><tag>.md)")
     ap.add_argument("--overwrite", action="store_true", help="replace existing results files")
     ap.add_argument("--no-gt", action="store_true", help="adapt without reading GT (scored with GT afterwards)")
+    ap.add_argument("--panels", type=Path, default=None, help="oakd: write the held-out pairs' panels here")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if a.case == "oakd":
+        return oakd(a, argv)
     samples, key, val = (road_pairs if a.case == "road" else indoor_pairs)(a.root)
     cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr, gt="off" if a.no_gt else "auto")
     out = a.work / f"{a.case}{a.tag}.pt"
@@ -179,6 +196,62 @@ def main(argv: list[str] | None = None) -> None:
     atomic_write_text(RESULTS / f"adapt_{a.case}{a.tag}.md", text, overwrite=a.overwrite)
     atomic_write_text(RESULTS / f"adapt_{a.case}{a.tag}.json", json.dumps({**rep, "scored_with_gt": scored}, indent=1,
                                                                          default=float),
+                      overwrite=a.overwrite)
+    print(text)
+
+
+def oakd(a: argparse.Namespace, argv: list[str] | None) -> None:
+    """The OAK-D case: adapt without GT, then the no-GT scores of SGBM, the default and the adapted weights on the
+    held-out pairs (and their panels with ``--panels``)."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.io.atomic import atomic_write_text
+    from stereo_unc.training.adapt import AdaptConfig, adapt
+    from stereo_unc.training.adapt_selfsup import unsupervised_scores
+
+    samples, key, _ = oakd_pairs(a.root)
+    cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, lr=a.lr)
+    out = a.work / f"oakd{a.tag}.pt"
+    res = adapt(samples, out, cfg, key, overwrite=True, keep_state=True, log=lambda m: print(m, flush=True),
+                source={"benchmark": "adapt_realdev.py oakd"})
+    rep = res.report
+    held = [s for s in samples if s.name in set(rep["held_out"])]
+    cand = res.out if res.written else Path(res.info["candidate"])
+    rep["sgbm"] = unsupervised_scores(Predictor("sgbm"), held, lambda s: None)
+    if a.panels is not None:
+        from stereo_unc.inference.options import PredictOptions
+        from stereo_unc.inference.run import predict_pairs
+
+        for label, w in (("default", cfg.base), ("adapted", str(cand))):
+            predict_pairs(Predictor(w), [(s.left_path, s.right_path) for s in held], [s.name for s in held],
+                          PredictOptions(out_dir=a.panels / label, overwrite=True))
+    rows = ["| weights | reconstruction error (grey levels) | census cost | left-right consistent % | match inside % |",
+            "|---|---|---|---|---|"]
+    for label in ("sgbm", "base", "adapted"):
+        v = rep[label]["summary"]
+        rows.append(f"| {label} | {v['recon_l1']:.2f} | {v['census']:.4f} | {v['lr_consistent']:.1f} | "
+                    f"{v['inside']:.1f} |")
+    per = ["| pair | " + " | ".join(f"{w} recon / LR %" for w in ("sgbm", "base", "adapted")) + " |",
+           "|---" * 4 + "|"]
+    for i, s in enumerate(held):
+        per.append(f"| {s.name} | " + " | ".join(
+            f"{rep[w]['per_pair'][i]['recon_l1']:.2f} / {rep[w]['per_pair'][i]['lr_consistent']:.1f}"
+            for w in ("sgbm", "base", "adapted")) + " |")
+    cmd = "python benchmarks/adapt_realdev.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    fit = rep["fit"]
+    text = "\n".join([
+        "# stereo-unc adapt on the OAK-D pairs of stereodemo (no GT)", "", f"Command: `{cmd}`", "",
+        f"Held-out pairs ({len(held)}): {', '.join(rep['held_out'])}. Fit pairs: {len(rep['split']['fit'])}; "
+        f"selection pairs: {', '.join(rep['split']['select'])}. Fit: {fit['steps']} steps in {fit['fit_minutes']} "
+        f"min, best step {fit['best_step']}; the base calibration kept; whole run {rep['minutes_total']} min.", "",
+        "Reconstruction error: mean |grey left - grey right at x - d| over pixels whose match is inside the right "
+        "view; census cost: mean soft-census cost at d; left-right consistent: % of those pixels whose disparity and "
+        "the right view's at the match (the mirrored, swapped pair through the same weights) agree within 1 px. "
+        "Means over the held-out pairs. sgbm: `--weights sgbm` (its holes count as no match).", "",
+        "\n".join(rows), "", rep["verdict"] + ("; written." if res.written else "; not written."), "",
+        "\n".join(per), ""])
+    RESULTS.mkdir(exist_ok=True)
+    atomic_write_text(RESULTS / f"adapt_oakd{a.tag}.md", text, overwrite=a.overwrite)
+    atomic_write_text(RESULTS / f"adapt_oakd{a.tag}.json", json.dumps(rep, indent=1, default=float),
                       overwrite=a.overwrite)
     print(text)
 

@@ -278,3 +278,15 @@ def test_adapt_without_gt_keeps_the_calibration_and_reports_without_gt(pairs: Pa
     if rc == 0:
         rec = (tmp_path / "nogt.toml").read_text()
         assert 'mode = "self-supervised"' in rec and "without GT" in rec
+
+
+def test_self_verdict_needs_a_measurable_gain() -> None:
+    from stereo_unc.training.adapt_selfsup import self_verdict
+
+    base = {"summary": {"census": 0.2, "recon_l1": 7.0, "lr_consistent": 80.0}}
+    ok, text = self_verdict(base, {"summary": {"census": 0.19999, "recon_l1": 7.0, "lr_consistent": 80.0}})
+    assert not ok and "no measurable change" in text
+    ok, text = self_verdict(base, {"summary": {"census": 0.19, "recon_l1": 6.9, "lr_consistent": 81.0}})
+    assert ok and "better" in text
+    ok, text = self_verdict(base, {"summary": {"census": 0.21, "recon_l1": 7.2, "lr_consistent": 79.0}})
+    assert not ok and "WORSE" in text

@@ -34,6 +34,11 @@ from stereo_unc.classical.cues import N_BASE_CUES
 
 #: a pixel is left-right consistent when its disparity and the right view's at its match agree within this (px)
 LR_TOLERANCE = 1.0
+#: the loss samples pixels where gamma and SGBM's kept match differ by at least this (px): elsewhere the blend
+#: weight does not move the answer
+DIFFER_PX = 0.5
+#: changes of the held-out census cost smaller than this (relative) count as none
+NO_CHANGE = 1e-3
 
 
 @dataclass(frozen=True)
@@ -75,7 +80,8 @@ def cost_channels(cues: np.ndarray | torch.Tensor, radius: int) -> Any:
 
 def self_loss(head: Any, teacher: Any, scene: Any, rng: np.random.Generator, crop: tuple[int, int], pixels: int,
               k: int, radius: int, w_unc: float, w_logit: float) -> torch.Tensor:
-    """The self-supervised loss on ``pixels`` random pixels of a random crop of a cached scene (module docstring):
+    """The self-supervised loss on ``pixels`` random pixels of a random crop of a cached scene, drawn where gamma and
+    the kept match differ by :data:`DIFFER_PX` or more (all pixels when none do) (module docstring):
     mean census cost at the blended disparity + ``w_unc`` x MSE of the MoG-EL outputs to the ``teacher``'s +
     ``w_logit`` x MSE of the blend logit to the teacher's."""
     from stereo_unc.models.hybrid import blend_disparity
@@ -86,13 +92,15 @@ def self_loss(head: Any, teacher: Any, scene: Any, rng: np.random.Generator, cro
     y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
     sl = (slice(y0, y0 + ch), slice(x0, x0 + cw))
     c = torch.from_numpy(scene.cues[(slice(None), *sl)].astype(np.float32))[None]
-    idx = rng.choice(ch * cw, min(pixels, ch * cw), replace=False)
+    g_all, a_all = np.ascontiguousarray(scene.gamma[sl]).ravel(), np.ascontiguousarray(alt_of(scene)[sl]).ravel()
+    apart = np.flatnonzero(np.abs(g_all - a_all) >= DIFFER_PX)  # where the blend weight moves the answer
+    pool = apart if apart.size else np.arange(ch * cw)
+    idx = rng.choice(pool, min(pixels, pool.size), replace=False)
     ys, xs = (torch.from_numpy(v) for v in np.divmod(idx, cw))
     out = head.at_points(c, ys, xs)
     with torch.no_grad():
         ref = teacher.at_points(c, ys, xs)
-    gamma = torch.from_numpy(np.ascontiguousarray(scene.gamma[sl]).ravel()[idx])
-    alt = torch.from_numpy(np.ascontiguousarray(alt_of(scene)[sl]).ravel()[idx])
+    gamma, alt = torch.from_numpy(g_all[idx]), torch.from_numpy(a_all[idx])
     d = blend_disparity(alt, gamma, out[4 * k])
     costs = cost_channels(c[0], radius)[:, ys, xs]
     photo = cost_at(costs, d - gamma, radius).mean()
@@ -167,15 +175,16 @@ def unsupervised_scores(predictor: Any, samples: Sequence[Any], max_disp_of: Any
 
 
 def self_verdict(base: dict[str, Any], adapted: dict[str, Any]) -> tuple[bool, str]:
-    """Whether the adapted weights are not worse than the base on the held-out pairs without GT: the census cost
-    (the loss the fit lowers) and the grey reconstruction error not above the base's, and a sentence saying so."""
+    """Whether the adapted weights are better than the base on the held-out pairs without GT: the census cost (the
+    loss the fit lowers) lower by at least :data:`NO_CHANGE` (relative) and the grey reconstruction error not
+    higher, and a sentence saying so (better, no measurable change, or worse)."""
     b, a = base["summary"], adapted["summary"]
-    ok = a["census"] <= b["census"] and a["recon_l1"] <= b["recon_l1"]
+    rel = (a["census"] - b["census"]) / b["census"] if b["census"] else 0.0
+    ok = rel <= -NO_CHANGE and a["recon_l1"] <= b["recon_l1"]
     txt = (f"held-out (no GT) census cost {b['census']:.4f} -> {a['census']:.4f}, reconstruction error "
            f"{b['recon_l1']:.2f} -> {a['recon_l1']:.2f} grey levels, left-right consistent {b['lr_consistent']:.1f} "
            f"-> {a['lr_consistent']:.1f} %")
-    same = a == b
-    lead = ("the adapted model is not worse than the base (same disparity): " if same else
-            "the adapted model reconstructs the held-out pairs better than the base: " if ok else
+    lead = ("the adapted model reconstructs the held-out pairs better than the base: " if ok else
+            "no measurable change on the held-out pairs (census cost within 0.1 %): " if abs(rel) < NO_CHANGE else
             "the adapted model is WORSE than the base on the held-out pairs: ")
     return ok, lead + txt
