@@ -1,5 +1,6 @@
 """Post-hoc calibration of the MoG-EL predictive distribution: one scale ``s`` about ``gamma`` (:func:`fit_scale`),
-or a variance-dependent factor ``s * V^power`` fitted over several kinds of scene (:func:`fit_scale_power`).
+or a variance-dependent factor ``s * V^power`` fitted over several kinds of scene (:func:`fit_scale_power`), with
+a per-image texture factor ``(T / TEXTURE_REF)^c`` (stereo_unc.mogel_maps.image_scale) when textures are given.
 
 The predictive distribution of a pixel is the Student-t mixture of the paper's Eq. ``predictive`` (all
 components centred on ``gamma``). Scaling it by ``s`` (``stereo_unc.mogel.rescale``: ``beta -> s^2 beta``) keeps
@@ -21,6 +22,7 @@ import torch
 
 from stereo_unc import mogel
 from stereo_unc.errors import OptionError
+from stereo_unc.mogel_maps import texture_factor
 
 #: the levels the fit aims at (issue 6: within 5 points of nominal at 68 % and 95 %)
 LEVELS: tuple[float, ...] = (0.68, 0.95)
@@ -44,9 +46,11 @@ class Calibration:
 class _PIT:
     """F_s(y) for many s without recomputing the standardised residuals (float64 numpy). ``power``: residuals
     also divided by ``V^power`` (V the total variance, stereo_unc.mogel.rescale's per-target factor); ``tail``:
-    degrees of freedom times ``tail`` (rescale's ``alpha -> t alpha, beta -> t beta`` keeps the scale)."""
+    degrees of freedom times ``tail`` (rescale's ``alpha -> t alpha, beta -> t beta`` keeps the scale);
+    ``factor`` [n]: residuals also divided by this per-target factor (the texture factor of its image)."""
 
-    def __init__(self, params: mogel.MoGParams, y: torch.Tensor, power: float = 0.0, tail: float = 1.0) -> None:
+    def __init__(self, params: mogel.MoGParams, y: torch.Tensor, power: float = 0.0, tail: float = 1.0,
+                 factor: np.ndarray | None = None) -> None:
         with torch.no_grad():
             k = params.K
             g = params.gamma.reshape(-1).double()
@@ -54,6 +58,8 @@ class _PIT:
             if power != 0.0:
                 v = mogel.total_variance(params).reshape(-1, 1).double()
                 scale = scale * v.pow(power)
+            if factor is not None:
+                scale = scale * torch.from_numpy(np.asarray(factor, dtype=np.float64)).reshape(-1, 1)
             self.z = ((y.reshape(-1).double() - g)[:, None] / scale).numpy()
             self.df = params.df().reshape(-1, k).double().numpy() * tail
             self.p = params.p.reshape(-1, k).double().numpy()
@@ -97,8 +103,10 @@ class _Critical:
     evaluating the mixture CDF per scale."""
 
     def __init__(self, r: np.ndarray, v: np.ndarray, h: np.ndarray, power: float,
-                 masks: dict[str, np.ndarray], levels: tuple[float, ...]) -> None:
+                 masks: dict[str, np.ndarray], levels: tuple[float, ...], factor: np.ndarray | None = None) -> None:
         crit = r[:, None] / (h * (v[:, None] ** power if power != 0.0 else 1.0))
+        if factor is not None:  # the per-target texture factor: inside iff s factor V^power H >= |y - gamma|
+            crit = crit / factor[:, None]
         self.sorted = {g: {q: np.sort(crit[m, j]) for j, q in enumerate(levels)} for g, m in masks.items()}
 
     def __call__(self, s: float) -> dict[str, dict[float, float]]:
@@ -161,6 +169,10 @@ class GroupCalibration:
     tail: float = 1.0
     #: the best worst-case error for each (tail, power) tried
     search_tail: dict[tuple[float, float], float] | None = None
+    #: the per-image texture power (stereo_unc.mogel_maps.image_scale; 0 = none)
+    texture_power: float = 0.0
+    #: the best worst-case error for each texture power tried (None: no textures given)
+    search_texture: dict[float, float] | None = None
 
     def to_dict(self) -> dict[str, object]:
         def fmt(c: dict[str, dict[float, float]]) -> dict[str, dict[str, float]]:
@@ -171,20 +183,28 @@ class GroupCalibration:
                                   "worst_error_by_power": {f"{p:g}": round(e, 4) for p, e in self.search.items()}}
         if self.search_tail:
             out["worst_error_by_tail_power"] = {f"{t:g}/{p:g}": round(e, 4) for (t, p), e in self.search_tail.items()}
+        if self.search_texture is not None:
+            out["texture_power"] = self.texture_power
+            out["worst_error_by_texture_power"] = {f"{c:g}": round(e, 4) for c, e in self.search_texture.items()}
         return out
 
 
 def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray,
                     powers: tuple[float, ...] = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5),
                     levels: tuple[float, ...] = LEVELS, lo: float = 0.25, hi: float = 4.0,
-                    steps: int = 57, tails: tuple[float, ...] = (1.0,)) -> GroupCalibration:
+                    steps: int = 57, tails: tuple[float, ...] = (1.0,), texture: np.ndarray | None = None,
+                    texture_powers: tuple[float, ...] = (0.0,), product_solver: bool = False) -> GroupCalibration:
     """Fit ``(scale, power)`` so that every group's coverage at every level is as close to nominal as possible:
     the smallest worst case ``max_{group, q} |cov(q) - q|`` over a log grid of ``steps`` scales in ``[lo, hi]``
     for each power in ``powers`` (ties: the smallest summed error), the best scale refined once on a grid 8x
     finer. ``params`` and ``y`` are flat ([n, K] and [n], finite targets); ``groups`` [n] labels the targets
     (e.g. "kitti", "middlebury"), so that one kind of scene cannot buy its calibration with another's.
     ``tails``: also search the tail factor of stereo_unc.mogel.rescale over these values (each ``t`` must keep
-    ``t alpha > 1`` for every target); ``search`` then holds each power's best over the tails."""
+    ``t alpha > 1`` for every target); ``search`` then holds each power's best over the tails.
+    ``texture`` [n]: the texture of each target's image (stereo_unc.mogel_maps.image_texture); then also search
+    the texture power over ``texture_powers`` (the per-image factor of stereo_unc.mogel_maps.image_scale).
+    ``product_solver``: the half-widths by stereo_unc.mogel.half_width (what ``predict --interval`` solves, about
+    6x faster on K = 20) instead of :func:`half_widths`' bisection."""
     if not levels or any(not (0.0 < q < 1.0) for q in levels):
         raise OptionError(f"calibration levels must lie strictly between 0 and 1, got {levels}")
     groups = np.asarray(groups)
@@ -207,27 +227,55 @@ def fit_scale_power(params: mogel.MoGParams, y: torch.Tensor, groups: np.ndarray
     a_min = float(params.alpha.min())
     if any(not (t > 0 and t * a_min > 1.0) for t in tails):
         raise OptionError(f"calibration tails must keep t * alpha > 1 (smallest alpha {a_min:.4g}), got {tails}")
+    if texture is not None:
+        texture = np.asarray(texture, dtype=np.float64).reshape(-1)
+        if texture.shape != (y.numel(),):
+            raise OptionError("calibration textures: one per target")
+    else:
+        texture_powers = (0.0,)
+    factors = {float(c): (None if c == 0.0 else texture_factor(texture, c)) for c in texture_powers}
     with torch.no_grad():
         r = (y.double() - params.gamma.reshape(-1).double()).abs().numpy()
         v = mogel.total_variance(params).reshape(-1).double().numpy()
-    best: tuple[tuple[float, float], float, float, float] | None = None
+    best: tuple[tuple[float, float], float, float, float, float] | None = None
     search: dict[float, float] = {}
     search_tail: dict[tuple[float, float], float] = {}
+    search_texture: dict[float, float] = {}
     for tail in tails:
-        h = half_widths(params, levels, tail)
+        h = _product_half_widths(params, levels, tail) if product_solver else half_widths(params, levels, tail)
         for power in powers:
-            crit = _Critical(r, v, h, power, masks, levels)
-            s0 = float(min(grid, key=lambda s: err(crit(float(s)))))
-            fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
-            s1 = float(min(fine, key=lambda s: err(crit(float(s)))))
-            e = err(crit(s1))
-            search[float(power)] = min(e[0], search.get(float(power), np.inf))
-            search_tail[(float(tail), float(power))] = e[0]
-            if best is None or e < best[0]:
-                best = (e, s1, float(power), float(tail))
+            for c, factor in factors.items():
+                crit = _Critical(r, v, h, power, masks, levels, factor)
+                s0 = float(min(grid, key=lambda s: err(crit(float(s)))))
+                fine = np.geomspace(s0 / ratio, s0 * ratio, 9)
+                s1 = float(min(fine, key=lambda s: err(crit(float(s)))))
+                e = err(crit(s1))
+                search[float(power)] = min(e[0], search.get(float(power), np.inf))
+                search_tail[(float(tail), float(power))] = min(e[0], search_tail.get((float(tail), float(power)),
+                                                                                     np.inf))
+                search_texture[c] = min(e[0], search_texture.get(c, np.inf))
+                if best is None or e < best[0]:
+                    best = (e, s1, float(power), float(tail), c)
     assert best is not None
-    _, s_best, p_best, t_best = best
+    _, s_best, p_best, t_best, c_best = best
     return GroupCalibration(scale=s_best, power=p_best, before=cov(_PIT(params, y), 1.0),
-                            after=cov(_PIT(params, y, p_best, t_best), s_best),
+                            after=cov(_PIT(params, y, p_best, t_best, factors[c_best]), s_best),
                             n={g: int(m.sum()) for g, m in masks.items()}, search=search, tail=t_best,
-                            search_tail=search_tail if len(tails) > 1 else None)
+                            search_tail=search_tail if len(tails) > 1 else None, texture_power=c_best,
+                            search_texture=search_texture if texture is not None else None)
+
+
+def _product_half_widths(params: mogel.MoGParams, levels: tuple[float, ...], tail: float = 1.0,
+                         chunk: int = 50_000) -> np.ndarray:
+    """:func:`half_widths` by the product's solver (stereo_unc.mogel.half_width of the tail-calibrated mixture,
+    components holding at most ``mogel.PRUNE_MASS`` of a target's responsibility left out), ``chunk`` targets at
+    a time: ``[n, len(levels)]`` float64."""
+    n = params.gamma.reshape(-1).shape[0]
+    out = np.empty((n, len(levels)))
+    for i in range(0, n, chunk):
+        part = mogel.MoGParams(**{f: getattr(params, f)[i : i + chunk] for f in
+                                  ("logits", "p", "gamma", "nu", "alpha", "beta")})
+        part = mogel.rescale(part, 1.0, 0.0, tail)
+        for j, q in enumerate(levels):
+            out[i : i + chunk, j] = mogel.half_width(part, q)
+    return out

@@ -11,7 +11,10 @@ import math
 
 from stereo_unc.errors import OptionError
 
-__all__ = ["check_calibration"]
+__all__ = ["check_calibration", "check_texture_power"]
+
+#: the largest |texture power| a calibration may carry (stereo_unc.mogel_maps.image_scale)
+TEXTURE_POWER_MAX = 2.0
 
 
 def check_calibration(scale: float, power: float, tail: float = 1.0) -> None:
@@ -23,3 +26,11 @@ def check_calibration(scale: float, power: float, tail: float = 1.0) -> None:
         raise OptionError(f"calibration power must be a finite number > -0.5, got {power}")
     if not (tail > 0 and math.isfinite(tail)):
         raise OptionError(f"calibration tail must be a positive finite number, got {tail}")
+
+
+def check_texture_power(texture_power: float) -> None:
+    """A finite texture power of magnitude at most :data:`TEXTURE_POWER_MAX`; anything else is an
+    :class:`OptionError`."""
+    if not (math.isfinite(texture_power) and abs(texture_power) <= TEXTURE_POWER_MAX):
+        raise OptionError(f"calibration texture power must be a finite number in [-{TEXTURE_POWER_MAX:g}, "
+                          f"{TEXTURE_POWER_MAX:g}], got {texture_power}")

@@ -7,6 +7,12 @@ beta_raw_1..K]``. The torch model and the lite runtime both take the branch's lo
 ``calibration_tail`` (``t``, 1 = none; read with ``getattr(cfg, "calibration_tail", 1.0)``): after the calibration,
 each component's ``alpha -> t alpha`` and ``beta -> t beta`` (Student-t degrees of freedom times ``t``, the same
 scale).
+
+``calibration_texture_power`` (``c``, 0 = none; ``getattr(cfg, "calibration_texture_power", 0.0)``): the scale of
+one image is ``calibration_scale * (T / TEXTURE_REF)^c`` (:func:`image_scale`), ``T`` the image's texture
+(:func:`image_texture` of the working left view the network reads). Both runtimes compute it once per image and
+pass it as the ``scale`` of :func:`moment_maps` and of stereo_unc.mogel.rescale / the interval half-widths; it is
+one number per image, so each image's ranking of uncertainties is unchanged.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stereo_unc.calibration_args import check_calibration
+from stereo_unc.calibration_args import check_calibration, check_texture_power
 from stereo_unc.classical.parallel import map_chunks
 from stereo_unc.classical.resample import bilinear_rows
 
@@ -25,6 +31,45 @@ EPS = 1e-6
 ALPHA_MAX = 1e4
 #: output rows per chunk of the full-resolution moments
 ROW_CHUNK = 64
+#: the texture (grey levels) at which the texture factor of :func:`image_scale` is 1
+TEXTURE_REF = 6.0
+#: textures below this (grey levels; a flat or nearly flat image) count as this much
+TEXTURE_FLOOR = 0.25
+
+
+def image_texture(img: np.ndarray) -> float:
+    """The texture of a uint8 RGB [H,W,3] (or grey [H,W]) image: the mean absolute difference of horizontally
+    adjacent luma values (ITU-R 601 weights, as ``cv2.cvtColor(RGB2GRAY)`` rounds them), in grey levels."""
+    import cv2
+
+    if img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
+    if img.ndim != 2 or img.shape[1] < 2:
+        raise ValueError(f"image_texture: expected an [H,W,3] or [H,W] image at least 2 px wide, got {img.shape}")
+    g = img.astype(np.float32)
+    return float(np.abs(g[:, 1:] - g[:, :-1]).mean(dtype=np.float64))
+
+
+def texture_factor(texture: np.ndarray, texture_power: float) -> np.ndarray:
+    """``(max(T, TEXTURE_FLOOR) / TEXTURE_REF)^texture_power`` of textures ``T`` (float64, elementwise): the
+    factor :func:`image_scale` applies, for many images at once (stereo_unc.calibration fits it)."""
+    check_texture_power(texture_power)
+    t = np.asarray(texture, dtype=np.float64)
+    if not (np.isfinite(t).all() and (t >= 0).all()):
+        raise ValueError("texture_factor: textures must be finite and >= 0")
+    return (np.maximum(t, TEXTURE_FLOOR) / TEXTURE_REF) ** float(texture_power)
+
+
+def image_scale(scale: float, texture_power: float = 0.0, texture: float | None = None) -> float:
+    """The calibration scale of one image: ``scale * (max(T, TEXTURE_FLOOR) / TEXTURE_REF)^texture_power`` for
+    its texture ``T`` (:func:`image_texture`); ``scale`` itself when ``texture_power`` is 0. A texture is needed
+    whenever the power is not 0."""
+    check_texture_power(texture_power)
+    if texture_power == 0.0:
+        return float(scale)
+    if texture is None:
+        raise ValueError("image_scale: a texture-dependent calibration needs the image's texture")
+    return float(scale) * float(texture_factor(np.float64(texture), texture_power))
 
 
 def softplus(x: np.ndarray) -> np.ndarray:

@@ -169,3 +169,84 @@ def test_critical_scales_give_the_coverage_of_the_mixture_cdf() -> None:
                     for q in LEVELS:
                         # equal up to targets within the bisection's tolerance of the interval's edge
                         assert abs(fast[g][q] - coverage_from_pit(u[m], q)) <= 1.0 / m.sum() + 1e-12, (tail, power, s)
+
+
+def test_image_scale_is_the_scale_times_the_texture_factor() -> None:
+    """mogel_maps.image_texture is the mean |horizontal luma step|; image_scale multiplies the record's scale by
+    (max(T, floor) / TEXTURE_REF)^c, is the scale itself at c = 0, and refuses a bad power or a missing texture."""
+    from stereo_unc.mogel_maps import TEXTURE_FLOOR, TEXTURE_REF, image_scale, image_texture, texture_factor
+
+    stripes = np.zeros((5, 8), np.uint8)
+    stripes[:, 1::2] = 10  # every horizontal step is 10 grey levels
+    assert image_texture(stripes) == pytest.approx(10.0)
+    rgb = np.repeat(stripes[..., None], 3, axis=2)
+    assert image_texture(rgb) == pytest.approx(10.0)
+    assert image_texture(np.full((4, 6, 3), 77, np.uint8)) == 0.0
+    assert image_scale(1.3, 0.0, None) == 1.3
+    assert image_scale(1.3, -0.5, TEXTURE_REF) == pytest.approx(1.3)
+    assert image_scale(1.0, -0.5, 4 * TEXTURE_REF) == pytest.approx(0.5)
+    assert image_scale(2.0, 0.25, 0.0) == pytest.approx(2.0 * (TEXTURE_FLOOR / TEXTURE_REF) ** 0.25)  # flat image
+    t = np.array([0.0, 3.0, 6.0, 24.0])
+    np.testing.assert_allclose(texture_factor(t, -0.4), [image_scale(1.0, -0.4, float(x)) for x in t], rtol=1e-12)
+    for bad in (float("nan"), 2.5, -3.0):
+        with pytest.raises(OptionError):
+            image_scale(1.0, bad, 6.0)
+    with pytest.raises(ValueError):
+        image_scale(1.0, -0.4, None)
+
+
+def _texture_targets(n: int, seed: int, c_true: float):
+    """Two groups of targets whose model says the same spread, but whose images have textures 3 and 12 and whose
+    true spread is the model's times (T / TEXTURE_REF)^c_true."""
+    from stereo_unc.mogel_maps import TEXTURE_REF
+
+    rng = np.random.default_rng(seed)
+    K = 2  # noqa: N806
+    f64 = torch.float64
+    groups = np.array(["smooth"] * (n // 2) + ["textured"] * (n // 2))
+    tex = np.where(groups == "smooth", 3.0, 12.0)
+    params = mogel.MoGParams(logits=torch.zeros(n, K, dtype=f64), p=torch.full((n, K), 0.5, dtype=f64),
+                             gamma=torch.zeros(n, 1, dtype=f64), nu=torch.full((n, K), 1.0, dtype=f64),
+                             alpha=torch.full((n, K), 200.0, dtype=f64), beta=torch.full((n, K), 2.0, dtype=f64))
+    v = mogel.moments(params).total.numpy()
+    y = torch.from_numpy(rng.standard_normal(n) * np.sqrt(v) * (tex / TEXTURE_REF) ** c_true)
+    return params, y, groups, tex
+
+
+def test_fit_scale_power_finds_the_texture_power() -> None:
+    """Without textures no scale brings a smooth and a textured group to nominal together; with them the fit
+    finds the texture power the targets were drawn with."""
+    from stereo_unc.calibration import fit_scale_power
+
+    params, y, groups, tex = _texture_targets(8000, 4, -0.5)
+    plain = fit_scale_power(params, y, groups, powers=(0.0,))
+    for product in (False, True):
+        cal = fit_scale_power(params, y, groups, powers=(0.0,), texture=tex, texture_powers=(-0.8, -0.5, -0.2, 0.0),
+                              product_solver=product)
+        assert cal.texture_power == pytest.approx(-0.5)
+        assert max(abs(c - q) for g in ("smooth", "textured") for q, c in cal.after[g].items()) < 0.02
+        assert cal.to_dict()["worst_error_by_texture_power"]["0"] == pytest.approx(plain.search[0.0], abs=1e-4)
+    assert max(abs(c - q) for g in ("smooth", "textured") for q, c in plain.after[g].items()) > 0.1
+    with pytest.raises(OptionError):
+        fit_scale_power(params, y, groups, powers=(0.0,), texture=tex[:10], texture_powers=(-0.5,))
+
+
+def test_critical_scales_with_a_texture_factor_give_the_coverage_of_the_mixture_cdf() -> None:
+    """_Critical with a per-target factor decides inside / outside as _PIT with the same factor."""
+    from stereo_unc.calibration import _PIT, LEVELS, _Critical, coverage_from_pit, half_widths
+    from stereo_unc.mogel_maps import texture_factor
+
+    p = _params(3000, K=4, seed=5)
+    y = _sample(p, 6) * 1.3
+    groups = np.array(["a", "b", "c"] * 1000)
+    masks = {g: groups == g for g in ("a", "b", "c")}
+    factor = texture_factor(np.where(groups == "a", 2.0, np.where(groups == "b", 6.0, 15.0)), -0.45)
+    r = (y - p.gamma[:, 0]).abs().numpy()
+    v = mogel.total_variance(p).reshape(-1).numpy()
+    h = half_widths(p, LEVELS, 0.8)
+    crit, pit = _Critical(r, v, h, 0.2, masks, LEVELS, factor), _PIT(p, y, 0.2, 0.8, factor)
+    for s in (0.5, 1.0, 2.2):
+        u, fast = pit(s), crit(s)
+        for g, m in masks.items():
+            for q in LEVELS:
+                assert abs(fast[g][q] - coverage_from_pit(u[m], q)) <= 1.0 / m.sum() + 1e-12, (g, q, s)

@@ -75,3 +75,25 @@ def test_predict_cli_refuses_bad_intervals_in_one_line(tmp_path, pair_files, cap
     code, _, err = run_cli(["predict", str(lp), str(rp), "-o", str(out), "--max-disp", "32", *extra], capsys)
     assert code == 2 and err.count("\n") == 1 and "--interval" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def test_a_texture_calibration_widens_each_image_by_its_factor(small_pair):
+    """With a texture power the predictor's scale for an image is mogel_maps.image_scale of its texture: every
+    half-width and every beta grows by that factor (squared for beta), the disparity does not change."""
+    from stereo_unc.mogel_maps import image_scale, image_texture
+
+    left, right, _ = small_pair
+    base = Predictor("default", threads=1)
+    base.calibration_texture_power = 0.0
+    tex = Predictor("default", threads=1)
+    tex.calibration_texture_power = -0.6
+    a = base.predict(left, right, max_disp=32, intervals=(0.68,), keep_params=True)
+    b = tex.predict(left, right, max_disp=32, intervals=(0.68,), keep_params=True)
+    assert np.array_equal(a.disparity, b.disparity)
+    t = b.meta["calibration_image"]["texture"]
+    assert t == pytest.approx(image_texture(left), rel=1e-3)  # the demo pair needs no photometric change
+    f = image_scale(1.0, -0.6, t)
+    assert b.meta["calibration_image"]["scale"] == pytest.approx(base.calibration_scale * f, rel=1e-5)
+    np.testing.assert_allclose(b.intervals["68"], a.intervals["68"] * f, rtol=1e-4)
+    np.testing.assert_allclose(b.params.beta.numpy(), a.params.beta.numpy() * f * f, rtol=1e-4)
+    assert "calibration_image" not in a.meta and b.meta["predictor"]["calibration_texture_power"] == -0.6

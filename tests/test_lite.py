@@ -112,7 +112,8 @@ def test_numpy_steps_match_pytorchs_operators():
         np.testing.assert_array_equal(avg_pool_same(g, k), ref)
     x = np.concatenate([rng.standard_normal(4000).astype(np.float32) * 8,
                         np.array([-200, -30, -17, 0, 1e-8, 19.9, 20, 20.1, 89, 1e4, np.inf, -np.inf], np.float32)])
-    ref = np.where(x > 20, x, np.log1p(np.exp(x.astype(np.float64)))).astype(np.float32)
+    with np.errstate(over="ignore"):
+        ref = np.where(x > 20, x, np.log1p(np.exp(x.astype(np.float64)))).astype(np.float32)
     got = mogel_maps.softplus(x)
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, ref, rtol=5e-7, atol=0)

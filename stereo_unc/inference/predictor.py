@@ -102,6 +102,10 @@ class Predictor:
         self.calibration_power = float(getattr(getattr(self.model, "cfg", None), "calibration_power", 0.0))
         #: then alpha -> t alpha, beta -> t beta (heavier tails for t < 1; mogel.rescale)
         self.calibration_tail = float(getattr(getattr(self.model, "cfg", None), "calibration_tail", 1.0))
+        #: and each image's scale times (texture / TEXTURE_REF)^this (stereo_unc.mogel_maps.image_scale)
+        self.calibration_texture_power = float(getattr(getattr(self.model, "cfg", None), "calibration_texture_power",
+                                                       0.0))
+        self._texture: float | None = None  # the texture of the image under way (mogel_maps.image_texture)
         self._levels: tuple[float, ...] = ()  # interval levels of the predict() call under way
         self._interval_s = 0.0  # seconds it spent on them
         self._keep_cues = False  # predict_cues under way: the cue head's input maps are kept
@@ -111,6 +115,7 @@ class Predictor:
         self.pipeline = pipeline_for(self.family, self.loaded.pipeline, photometric, where)
         if not self.pipeline.calibration:  # the predictive distribution as the network outputs it
             self.calibration_scale, self.calibration_power, self.calibration_tail = 1.0, 0.0, 1.0
+            self.calibration_texture_power = 0.0
 
     @property
     def name(self) -> str:
@@ -176,13 +181,23 @@ class Predictor:
         return {"weights": self.loaded.source, "name": self.loaded.name, "sha256": self.loaded.sha256,
                 "family": self.family, "K": self.K, "device": str(self.device),
                 **({"calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power,
-                    "calibration_tail": self.calibration_tail} if self.K else {}), **self.loaded.info,
+                    "calibration_tail": self.calibration_tail,
+                    "calibration_texture_power": self.calibration_texture_power} if self.K else {}),
+                **self.loaded.info,
                 "runtime": "torch"}
 
     @property
     def calibrated(self) -> bool:
         """Whether the predictive distribution is rescaled (a calibration other than the identity)."""
-        return bool(self.K) and is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
+        return bool(self.K) and (is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
+                                 or self.calibration_texture_power != 0.0)
+
+    def _image_scale(self) -> float:
+        """The calibration scale of the image under way (stereo_unc.mogel_maps.image_scale of its texture)."""
+        from stereo_unc.mogel_maps import image_scale
+
+        return image_scale(self.calibration_scale, getattr(self, "calibration_texture_power", 0.0),
+                           getattr(self, "_texture", None))
 
     @staticmethod
     def _check(left: np.ndarray, right: np.ndarray) -> None:
@@ -315,7 +330,11 @@ class Predictor:
                         keep_params: bool = True) -> Prediction:
         """A :class:`Prediction` for float tensors [1,3,H,W] in [0, 1] (e.g. adversarial images that are not
         uint8), built by the same maps -> moments -> summary path as :meth:`predict`."""
+        from stereo_unc.mogel_maps import image_texture
+
         out = self.forward(left_t, right_t, max_disp, prior)
+        if self.calibration_texture_power != 0.0:  # the calibration's per-image factor, of the image as uint8
+            self._texture = image_texture((left_t[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy())
         return self._run(None, None, max_disp, keep_params, {}, batched=(out, 0))  # type: ignore[arg-type]
 
     @torch.no_grad()
@@ -418,7 +437,7 @@ class Predictor:
             from stereo_unc.inference.intervals import half_widths
 
             t = time.perf_counter()
-            hw = half_widths(raw.cpu(), self.K, self._levels, self.calibration_scale, self.calibration_power,
+            hw = half_widths(raw.cpu(), self.K, self._levels, self._image_scale(), self.calibration_power,
                              self.calibration_tail)
             maps.update({f"halfwidth:{k}": v for k, v in hw.items()})
             self._interval_s += time.perf_counter() - t
@@ -433,7 +452,7 @@ class Predictor:
         ``alpha_min``: the alpha floor still to apply (1 where the model applied it)."""
         from stereo_unc.mogel_maps import moment_maps
 
-        return moment_maps(rows, h, w, self.K, core, sums, self.calibration_scale, self.calibration_power,
+        return moment_maps(rows, h, w, self.K, core, sums, self._image_scale(), self.calibration_power,
                            alpha_min, self.calibration_tail)
 
     def _run(self, left: np.ndarray, right: np.ndarray, md: int, keep_params: bool,
@@ -442,6 +461,10 @@ class Predictor:
              tile_overlap: int | None = None,
              given: tuple[np.ndarray, np.ndarray, int] | None = None) -> Prediction:
         t = time.perf_counter()
+        if left is not None and self.calibration_texture_power != 0.0:
+            from stereo_unc.mogel_maps import image_texture
+
+            self._texture = image_texture(left)  # the working left view: the calibration's per-image factor
         if batched is not None:  # predict_many already ran the network on the whole batch
             band_sums: list[dict[str, np.ndarray]] = [{}]
             maps = self._band_maps(None, None, md, None, None, keep_params, band_sums[0],  # type: ignore[arg-type]
@@ -502,7 +525,10 @@ class Predictor:
             if keep_params and maps.get("_raw") is not None:
                 pred.params = mogel.rescale(
                     mogel.activate(torch.from_numpy(np.ascontiguousarray(maps["_raw"])).float(), self.K),
-                    self.calibration_scale, self.calibration_power, self.calibration_tail)
+                    self._image_scale(), self.calibration_power, self.calibration_tail)
+            if self.calibration_texture_power != 0.0:
+                pred.meta["calibration_image"] = {"texture": round(float(self._texture or 0.0), 4),
+                                                  "scale": round(self._image_scale(), 6)}
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t

@@ -26,7 +26,7 @@ from stereo_unc.inference.prediction import Prediction, _summary, check_pair, fi
 from stereo_unc.inference.tiling import maps_maybe_banded
 from stereo_unc.lite.graphs import lite_spec, verify_graphs
 from stereo_unc.lite.model import LiteHybrid
-from stereo_unc.mogel_maps import moment_maps
+from stereo_unc.mogel_maps import image_scale, image_texture, moment_maps
 
 
 class LitePredictor:
@@ -68,10 +68,14 @@ class LitePredictor:
         self.calibration_power = float(getattr(cfg, "calibration_power", 0.0))
         self.calibration_tail = float(getattr(cfg, "calibration_tail", 1.0))
         check_calibration(self.calibration_scale, self.calibration_power, self.calibration_tail)
+        #: each image's scale times (texture / TEXTURE_REF)^this (stereo_unc.mogel_maps.image_scale)
+        self.calibration_texture_power = float(getattr(cfg, "calibration_texture_power", 0.0))
+        self._texture: float | None = None  # the texture of the image under way (mogel_maps.image_texture)
         self.pipeline = pipeline_for("hybrid", self.record.data.get("pipeline"), photometric,
                                      f"weights {self.record.name}")
         if not self.pipeline.calibration:
             self.calibration_scale, self.calibration_power, self.calibration_tail = 1.0, 0.0, 1.0
+            self.calibration_texture_power = 0.0
 
     @property
     def name(self) -> str:
@@ -90,7 +94,12 @@ class LitePredictor:
         return {"weights": self.record.name, "name": self.record.name, "sha256": self.record.sha256,
                 "family": self.family, "K": self.K, "device": self.device,
                 "calibration_scale": self.calibration_scale, "calibration_power": self.calibration_power,
-                "calibration_tail": self.calibration_tail, "format": "record", "runtime": "lite"}
+                "calibration_tail": self.calibration_tail,
+                "calibration_texture_power": self.calibration_texture_power, "format": "record", "runtime": "lite"}
+
+    def _image_scale(self) -> float:
+        """The calibration scale of the image under way (stereo_unc.mogel_maps.image_scale of its texture)."""
+        return image_scale(self.calibration_scale, self.calibration_texture_power, self._texture)
 
     def predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None = None, scale: float = 1.0,
                 keep_params: bool = False, tile_rows: int | None = None,
@@ -114,10 +123,13 @@ class LitePredictor:
         from stereo_unc.classical.photometric import prepare_pair
 
         left, right = prepare_pair(left, right, meta, steps=self.pipeline.photometric)
+        if self.calibration_texture_power != 0.0:
+            self._texture = image_texture(left)  # the working left view: the calibration's per-image factor
         md = search_range(left, right, max_disp, sx, meta)  # the hybrid needs a range: its pipelines estimate one
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
-        calibrated = is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
+        calibrated = (is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
+                      or self.calibration_texture_power != 0.0)
         return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
                                  self.describe(), pipeline_record(self.pipeline, max_disp, calibrated=calibrated))
 
@@ -154,6 +166,9 @@ class LitePredictor:
         pred = Prediction(disparity=maps["disparity"], aleatoric=maps["aleatoric"], epistemic=maps["epistemic"],
                           components=maps["components"], meta=meta)
         pred.meta["summary"] = _summary(band_sums)
+        if self.calibration_texture_power != 0.0:
+            pred.meta["calibration_image"] = {"texture": round(float(self._texture or 0.0), 4),
+                                              "scale": round(self._image_scale(), 6)}
         timings["moments"] = time.perf_counter() - t
         pred.meta["outputs"] = ["disparity", "aleatoric", "epistemic", "components"]
         pred.meta["notes"] = ["this model predicts no occlusion"]
@@ -168,6 +183,6 @@ class LitePredictor:
         h, w = out["disp"].shape
         maps: dict[str, np.ndarray] = {"disparity": out["disp"]}
         maps.update(moment_maps(lambda r0, r1: bilinear_rows(half, (h, w), r0, r1), h, w, self.K, core, sums,
-                                self.calibration_scale, self.calibration_power, float(self.model.cfg.alpha_min),
+                                self._image_scale(), self.calibration_power, float(self.model.cfg.alpha_min),
                                 self.calibration_tail))
         return maps

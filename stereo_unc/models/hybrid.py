@@ -127,6 +127,9 @@ class HybridConfig:
     # Then every component's alpha -> t alpha, beta -> t beta (Student-t degrees of freedom times t, same scale;
     # stereo_unc.mogel.rescale): t < 1 gives heavier tails. Fitted with the two above on real pairs.
     calibration_tail: float = 1.0
+    # Then the scale of each image times (T / 6)^c, T its texture (stereo_unc.mogel_maps.image_scale): one
+    # number per image, fitted with the three above on real pairs and their rescaled / grey copies.
+    calibration_texture_power: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -397,7 +397,8 @@ def export(model: Any, head: Any, cal: Any, out: Path, meta: dict[str, Any],
     for n, v in head.state_dict().items():
         state["cue." + n] = v.clone()
     cfg = {**model.cfg.to_dict(), "calibration_scale": float(cal.scale), "calibration_power": float(cal.power),
-           "calibration_tail": float(cal.tail)}
+           "calibration_tail": float(cal.tail),
+           "calibration_texture_power": float(getattr(cal, "texture_power", 0.0))}
     obj = {"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": cfg, "state_dict": state, "step": None,
            "meta": meta, **({"pipeline": dict(pipeline)} if pipeline else {})}
     _build_from_ours(obj, str(out))  # must load strictly

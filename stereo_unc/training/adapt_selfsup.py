@@ -48,9 +48,10 @@ class KeptCalibration:
     scale: float
     power: float
     tail: float
+    texture_power: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"scale": self.scale, "power": self.power, "tail": self.tail,
+        return {"scale": self.scale, "power": self.power, "tail": self.tail, "texture_power": self.texture_power,
                 "fitted": False, "note": "kept from the base weights: without GT nothing measures the errors"}
 
 
@@ -58,7 +59,8 @@ def kept_calibration(model: Any) -> KeptCalibration:
     """The calibration in ``model``'s config (1, 0, 1 where it has none)."""
     cfg = model.cfg
     return KeptCalibration(float(getattr(cfg, "calibration_scale", 1.0)), float(getattr(cfg, "calibration_power", 0.0)),
-                           float(getattr(cfg, "calibration_tail", 1.0)))
+                           float(getattr(cfg, "calibration_tail", 1.0)),
+                           float(getattr(cfg, "calibration_texture_power", 0.0)))
 
 
 def cost_at(costs: torch.Tensor, delta: torch.Tensor, radius: int) -> torch.Tensor:
