@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     lines = [f"Middlebury Motorcycle (scikit-image, 741x500), weights {side['weights']['name']}: "
              f"EPE {err.mean():.2f} px, bad-3 {100 * (err > 3).mean():.1f} %",
              f"68 % intervals cover {cov['68']:.1f} % of the GT pixels, 95 % intervals cover {cov['95']:.1f} %"]
-    write_png(a.out, caption(panel, lines))
+    write_png(a.out, caption(panel, lines), overwrite=True)
     print(json.dumps({"coverage": cov, "epe": float(err.mean()), "out": str(a.out)}))
 
 
