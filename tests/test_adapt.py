@@ -290,3 +290,23 @@ def test_self_verdict_needs_a_measurable_gain() -> None:
     assert ok and "better" in text
     ok, text = self_verdict(base, {"summary": {"census": 0.21, "recon_l1": 7.2, "lr_consistent": 79.0}})
     assert not ok and "WORSE" in text
+
+
+def test_adapted_weights_run_the_lite_runtime_as_torch_does(adapted: dict, pairs: Path) -> None:
+    """The adapted weights ship lite graphs beside them (exported from the adapted model, weights read from its .pt):
+    ``--runtime auto`` takes lite, and lite gives torch's answer."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.io.images import read_pair
+    from stereo_unc.lite.select import choose_runtime, open_predictor
+
+    out = str(adapted["out"])
+    assert [p.name for p in sorted(Path(out).parent.glob("cam.*.onnx"))] == ["cam.cue.onnx", "cam.refine.onnx",
+                                                                              "cam.unc.onnx"]
+    assert choose_runtime("auto", out) == "lite"
+    left, right = read_pair(pairs / "left" / "p0.png", pairs / "right" / "p0.png")
+    lite = open_predictor(out, "auto", threads=1)
+    assert lite.describe()["runtime"] == "lite"
+    a, b = lite.predict(left, right, max_disp=16), Predictor(out, threads=1).predict(left, right, max_disp=16)
+    assert float(np.abs(a.disparity - b.disparity).max()) < 1e-3
+    rel = np.abs(a.epistemic - b.epistemic) / np.maximum(np.abs(b.epistemic), 1e-12)
+    assert float(np.quantile(rel, 0.999)) < 1e-3

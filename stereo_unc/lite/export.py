@@ -149,12 +149,31 @@ def _record_file(name: str) -> Path:
     raise WeightsError(f"no weights record file for {name!r} in {SPEC_DIR}")
 
 
+def write_graphs(model: Any, pt: Path, sha256: str) -> tuple[dict[str, tuple[str, str, int]], str]:
+    """Export ``model``'s graphs beside its weights file ``pt`` (sha256 ``sha256``; the graphs read their weights
+    from it, :func:`externalize`) as ``STEM.refine.onnx``, ...; returns ``{graph: (file, sha256, size)}`` and the
+    record's ``[lite]`` table as TOML text."""
+    import tomllib
+
+    from stereo_unc.io.atomic import atomic_write_bytes
+
+    graphs = {name: externalize(data, pt) for name, data in export_graphs(model).items()}
+    files: dict[str, tuple[str, str, int]] = {}
+    for name, data in graphs.items():
+        f = f"{pt.stem}.{name}.onnx"
+        atomic_write_bytes(pt.parent / f, data, overwrite=True)
+        files[name] = (f, hashlib.sha256(data).hexdigest(), len(data))
+    table = lite_table(sha256, files, model.cfg.to_dict())
+    tomllib.loads(table)  # the table must parse
+    return files, table
+
+
 def export(weights: str = "default", write_record: bool = True) -> dict[str, Any]:
     """Export the graphs of record ``weights`` next to its file and (``write_record``) write its ``[lite]`` table;
     returns what was written."""
     import tomllib
 
-    from stereo_unc.io.atomic import atomic_write_bytes, atomic_write_text
+    from stereo_unc.io.atomic import atomic_write_text
     from stereo_unc.weights import get_record, load_weights
 
     rec = get_record(weights)
@@ -163,16 +182,7 @@ def export(weights: str = "default", write_record: bool = True) -> dict[str, Any
     loaded = load_weights(rec.name)  # verifies the .pt against the record
     assert rec.installed_path is not None
     folder = rec.installed_path.parent
-    stem = Path(rec.file).stem
-    graphs = {name: externalize(data, rec.installed_path) for name, data in export_graphs(loaded.model).items()}
-    files: dict[str, tuple[str, str, int]] = {}
-    for name, data in graphs.items():
-        f = f"{stem}.{name}.onnx"
-        atomic_write_bytes(folder / f, data, overwrite=True)
-        files[name] = (f, hashlib.sha256(data).hexdigest(), len(data))
-    config = loaded.model.cfg.to_dict()
-    table = lite_table(loaded.sha256, files, config)
-    tomllib.loads(table)  # the table must parse
+    files, table = write_graphs(loaded.model, rec.installed_path, loaded.sha256)
     out: dict[str, Any] = {"record": rec.name, "folder": str(folder), "files": files, "table": table}
     if write_record:
         path = _record_file(rec.name)

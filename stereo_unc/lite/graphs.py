@@ -12,7 +12,8 @@ A record's ``[lite]`` table (written by ``python -m stereo_unc.lite.export``)::
     [lite.config]           # the model's whole HybridConfig at export (the .pt's model_config)
     ...
 
-The graphs' files are looked up where the record's own file is (stereo_unc/weights/, then a checkout's weights/).
+The graphs' files are looked up where the record's own file is (stereo_unc/weights/, then a checkout's weights/;
+for a record kept beside its weights file, as ``adapt`` writes them, that file's folder).
 """
 
 from __future__ import annotations
@@ -86,9 +87,11 @@ def lite_spec(record: WeightsRecord) -> LiteSpec | None:
     return LiteSpec(record.name, d["source_sha256"], opset, graphs, dict(cfg))
 
 
-def graph_path(g: GraphFile) -> Path | None:
-    """Where graph ``g``'s file is installed (the record's file's folders, in order), or None."""
-    for d in weights_dirs():
+def graph_path(g: GraphFile, record: WeightsRecord | None = None) -> Path | None:
+    """Where graph ``g``'s file is installed, or None: for a record kept beside its weights file (an adapted model,
+    stereo_unc.record_sidecar) that file's folder, else the folders records' files are looked for in, in order."""
+    where = getattr(record, "where", "")  # set on records read from beside their weights file
+    for d in [Path(where).parent] if where else weights_dirs():
         if (d / g.file).is_file():
             return d / g.file
     return None
@@ -104,7 +107,7 @@ def verify_graphs(record: WeightsRecord, spec: LiteSpec) -> dict[str, Path]:
                            f"{EXPORT_HINT} or use --runtime torch")
     out: dict[str, Path] = {}
     for name, g in spec.graphs.items():
-        p = graph_path(g)
+        p = graph_path(g, record)
         if p is None:
             where = ", ".join(str(d) for d in weights_dirs())
             raise WeightsNotInstalledError(f"lite graph {g.file} of {record.name!r} is not installed (looked in "

@@ -45,7 +45,7 @@ def lite_obstacle(weights: str, device: str = "cpu", amp: bool = False, batch: i
         check_supported(spec.config)
     except UnsupportedModelError as e:
         return f"the lite runtime does not implement this model ({e})"
-    missing = [g.file for g in spec.graphs.values() if graph_path(g) is None]
+    missing = [g.file for g in spec.graphs.values() if graph_path(g, rec) is None]
     if missing:
         return f"the lite graph {missing[0]} of {rec.name!r} is not installed"
     return None

@@ -459,6 +459,27 @@ def verdict(base: dict[str, Any], adapted: dict[str, Any]) -> tuple[bool, str]:
     return ok, lead + txt
 
 
+def lite_graphs(out: Path, digest: str, log: Log | None = None) -> dict[str, Any] | None:
+    """The lite runtime's graphs of the adapted weights ``out``, exported beside it (stereo_unc.lite.export), as the
+    record's ``[lite]`` table; None (said in ``log``) where the ``onnx`` package to export them is not installed,
+    and the adapted weights then run the torch runtime."""
+    import tomllib
+
+    from stereo_unc.weights import load_weights
+
+    try:
+        import onnx  # noqa: F401 - the export needs it
+    except ImportError:
+        if log:
+            log("no lite graphs written (exporting them needs the onnx package: pip install 'stereo-unc[export]'); "
+                "the adapted weights run the torch runtime")
+        return None
+    from stereo_unc.lite.export import write_graphs
+
+    _, table = write_graphs(load_weights(str(out)).model, out, digest)
+    return tomllib.loads(table)["lite"]
+
+
 # ------------------------------------------------------------------------------------------- the whole run
 
 
@@ -547,6 +568,9 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
         raise OutputExistsError(f"{out} appeared while adapting; not replaced (pass --overwrite)")
     cand.replace(out)
     rec = adapted_record(out, digest, lw, model, report)
+    lite = lite_graphs(out, digest, log)
+    if lite is not None:
+        rec["lite"] = lite
     write_record(record_path(out), rec)
     if not keep_state:
         shutil.rmtree(sd, ignore_errors=True)
