@@ -223,7 +223,7 @@ def oakd(a: argparse.Namespace, argv: list[str] | None) -> None:
 
         for label, w in (("default", cfg.base), ("adapted", str(cand))):
             predict_pairs(Predictor(w), [(s.left_path, s.right_path) for s in held], [s.name for s in held],
-                          PredictOptions(out_dir=a.panels / label, overwrite=True))
+                          PredictOptions(out_dir=a.panels / label, overwrite=a.overwrite))
     rows = ["| weights | reconstruction error (grey levels) | census cost | left-right consistent % | match inside % |",
             "|---|---|---|---|---|"]
     for label in ("sgbm", "base", "adapted"):

@@ -20,11 +20,11 @@ GT pixels with |error| > 3 px (the head's own blended disparity on the cached ma
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from results_io import add_output_args, check_outputs, write_outputs
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -59,10 +59,9 @@ def main() -> None:
     ap.add_argument("--weights", default="default")
     ap.add_argument("--root", default=str(SHARED / "real-dev"))
     ap.add_argument("--per-scene", type=int, default=20000)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--md", default=None)
-    ap.add_argument("--overwrite", action="store_true", help="replace existing --json / --md files")
+    add_output_args(ap)
     a = ap.parse_args()
+    check_outputs(a)
     torch.set_num_threads(1)
     build_cache(a.root, a.cache, threads=1, log=lambda m: print(m, flush=True))
     model = load_weights(a.weights).model
@@ -131,12 +130,7 @@ def main() -> None:
                      f"{r['scenes_with_pixels']} |")
     text = "\n".join(lines) + "\n"
     print(text)
-    from stereo_unc.io.atomic import atomic_write_text
-
-    if a.json:
-        atomic_write_text(a.json, json.dumps(out, indent=1) + "\n", overwrite=a.overwrite)
-    if a.md:
-        atomic_write_text(a.md, text, overwrite=a.overwrite)
+    write_outputs(a, out, text)
 
 
 if __name__ == "__main__":

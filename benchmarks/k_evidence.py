@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from results_io import add_output_args, check_outputs, write_outputs
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -89,10 +90,9 @@ def main() -> None:
     ap.add_argument("--cache", required=True)
     ap.add_argument("--head", action="append", required=True, help="NAME=PATH (cue_fit fit output or weights)")
     ap.add_argument("--root", default=str(SHARED / "real-dev"))
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--md", default=None)
-    ap.add_argument("--overwrite", action="store_true", help="replace existing --json / --md files")
+    add_output_args(ap)
     a = ap.parse_args()
+    check_outputs(a)
     torch.set_num_threads(1)
     build_cache(a.root, a.cache, threads=1, log=lambda m: print(m, flush=True))
     train = [load_cached(p) for p in sorted(glob.glob(f"{a.cache}/train/*.npz")) if "@" not in Path(p).name]
@@ -122,12 +122,7 @@ def main() -> None:
     out = {"heads": a.head, "calibration": cals, "rows": rows, "summary": summary}
     text = markdown(out)
     print(text)
-    from stereo_unc.io.atomic import atomic_write_text
-
-    if a.json:
-        atomic_write_text(a.json, json.dumps(out, indent=1) + "\n", overwrite=a.overwrite)
-    if a.md:
-        atomic_write_text(a.md, text + "\n", overwrite=a.overwrite)
+    write_outputs(a, out, text)
 
 
 KEYS = ("nll", "nll_edge", "nll_interior", "cov68", "cov95", "spearman", "ause_epe", "epe", "components_used",

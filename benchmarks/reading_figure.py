@@ -2,7 +2,7 @@
 GT (scikit-image's Middlebury Motorcycle, bundled), with the measured coverage of its 68 % and 95 % predictive
 intervals printed under it.
 
-    python benchmarks/reading_figure.py --out docs/panel.png
+    python benchmarks/reading_figure.py --out docs/panel.png --overwrite
 
 Runs the real command (``stereo-unc predict --interval 0.68 --interval 0.95``, the default weights) in a child
 process, reads the written disparity and interval half-widths, and counts the GT pixels with |d - d_true| <= q.
@@ -49,7 +49,10 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--weights", default="default")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     a = ap.parse_args(argv)
+    if a.out.exists() and not a.overwrite:
+        raise SystemExit(f"error: {a.out} exists; pass --overwrite to replace it")
     left, right, gt = motorcycle(with_gt=True)
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
@@ -70,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
     lines = [f"Middlebury Motorcycle (scikit-image, 741x500), weights {side['weights']['name']}: "
              f"EPE {err.mean():.2f} px, bad-3 {100 * (err > 3).mean():.1f} %",
              f"68 % intervals cover {cov['68']:.1f} % of the GT pixels, 95 % intervals cover {cov['95']:.1f} %"]
-    write_png(a.out, caption(panel, lines), overwrite=True)
+    write_png(a.out, caption(panel, lines), overwrite=a.overwrite)
     print(json.dumps({"coverage": cov, "epe": float(err.mean()), "out": str(a.out)}))
 
 

@@ -34,6 +34,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from results_io import add_output_args, check_outputs, write_outputs
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -377,19 +378,13 @@ def main() -> None:
     ap.add_argument("--samples", default=None,
                     help="also save 3,000 GT pixels of each clean / shifted prediction here (npz: errors, "
                          "half-widths, cues), for fitting a calibration elsewhere")
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--md", default=None)
-    ap.add_argument("--overwrite", action="store_true", help="replace existing --json / --md files")
+    add_output_args(ap)
     a = ap.parse_args()
+    check_outputs(a)
     res = run(a)
     text = markdown(res)
     print(text)
-    from stereo_unc.io.atomic import atomic_write_text
-
-    if a.json:
-        atomic_write_text(a.json, json.dumps(res, indent=1) + "\n", overwrite=a.overwrite)
-    if a.md:
-        atomic_write_text(a.md, text + "\n", overwrite=a.overwrite)
+    write_outputs(a, res, text)
 
 
 if __name__ == "__main__":

@@ -310,3 +310,12 @@ def test_adapted_weights_run_the_lite_runtime_as_torch_does(adapted: dict, pairs
     assert float(np.abs(a.disparity - b.disparity).max()) < 1e-3
     rel = np.abs(a.epistemic - b.epistemic) / np.maximum(np.abs(b.epistemic), 1e-12)
     assert float(np.quantile(rel, 0.999)) < 1e-3
+
+
+def test_leftover_lite_graphs_of_the_output_are_not_overwritten(tmp_path: Path) -> None:
+    from stereo_unc.errors import OutputExistsError
+
+    (tmp_path / "cam.unc.onnx").write_bytes(b"not ours")
+    with pytest.raises(OutputExistsError, match="cam.unc.onnx exists"):
+        A.adapt([], tmp_path / "cam.pt")
+    assert (tmp_path / "cam.unc.onnx").read_bytes() == b"not ours"

@@ -158,6 +158,15 @@ def uses_gt(samples: Sequence[Any], gt: str = "auto") -> bool:
                        "for every pair, or adapt without reading it (--no-gt)")
 
 
+def existing_outputs(out: Path) -> list[Path]:
+    """The files :func:`adapt` writes for ``out`` that exist already: the weights, their record and their lite
+    graphs (stereo_unc.lite.export.write_graphs names them)."""
+    from stereo_unc.lite.graphs import GRAPHS
+
+    files = [out, record_path(out), *(out.with_name(f"{out.stem}.{g}.onnx") for g in GRAPHS)]
+    return [p for p in files if p.exists()]
+
+
 def state_dir(out: str | Path) -> Path:
     """Where an adaptation to ``out`` keeps its caches and checkpoint: ``OUT.adapt/`` beside it."""
     out = Path(out)
@@ -495,8 +504,8 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     out = Path(out)
     if out.suffix != ".pt":
         raise OptionError(f"-o must name a .pt weights file, got {out}")
-    if (out.exists() or record_path(out).exists()) and not overwrite:
-        raise OutputExistsError(f"{out if out.exists() else record_path(out)} exists (pass --overwrite to replace it)")
+    if (there := existing_outputs(out)) and not overwrite:
+        raise OutputExistsError(f"{there[0]} exists (pass --overwrite to replace it)")
     if cfg.minutes <= 0:
         raise OptionError(f"--minutes must be > 0, got {cfg.minutes}")
     t_start = time.time()
@@ -564,8 +573,8 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     res = AdaptResult(report, False, out, info={"candidate": str(cand)})
     if not ok:
         return res
-    if (out.exists() or record_path(out).exists()) and not overwrite:
-        raise OutputExistsError(f"{out} appeared while adapting; not replaced (pass --overwrite)")
+    if (there := existing_outputs(out)) and not overwrite:
+        raise OutputExistsError(f"{there[0]} appeared while adapting; not replaced (pass --overwrite)")
     cand.replace(out)
     rec = adapted_record(out, digest, lw, model, report)
     lite = lite_graphs(out, digest, log)
