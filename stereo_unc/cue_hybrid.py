@@ -5,7 +5,7 @@ Both runtimes run this one function: the torch runtime with the stacks as torch 
 run by cv2.dnn (stereo_unc.lite.model). Everything between the stacks is gradient-free and comes from
 stereo_unc.classical (census, row features, cue maps, resampling) and stereo_unc.mogel_maps (the branch's log
 variance). stereo_unc.models.hybrid.HybridStereo.forward is the differentiable form that training and FGSM use;
-tests/test_cue_hybrid.py checks the two agree.
+tests/test_cues.py checks the two agree.
 
 The configuration :func:`check_supported` accepts: an SGBM prior, the uncertainty U-Net (``unc_branch``), the cue
 head, with or without its blend (``cue_blend``) towards SGBM's kept matches (``cue_alt = "kept"``), optional fill /

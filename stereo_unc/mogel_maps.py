@@ -23,14 +23,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from stereo_unc.calibration_args import check_calibration, check_texture_power
+from stereo_unc.classical import fastmath
 from stereo_unc.classical.parallel import map_chunks
 from stereo_unc.classical.resample import bilinear_rows
 
 #: stereo_unc.mogel.EPS / ALPHA_MAX (Python floats: they take the dtype of the array they meet)
 EPS = 1e-6
 ALPHA_MAX = 1e4
-#: output rows per chunk of the full-resolution moments
-ROW_CHUNK = 64
+#: raw values (4K x rows x W) per chunk of the full-resolution moments: the dozens of passes over a chunk stay in
+#: the CPU's cache
+CHUNK_VALUES = 1 << 20
 #: the texture (grey levels) at which the texture factor of :func:`image_scale` is 1
 TEXTURE_REF = 6.0
 #: textures below this (grey levels; a flat or nearly flat image) count as this much
@@ -72,26 +74,26 @@ def image_scale(scale: float, texture_power: float = 0.0, texture: float | None 
     return float(scale) * float(texture_factor(np.float64(texture), texture_power))
 
 
+def chunk_rows(k: int, w: int) -> int:
+    """Output rows per chunk of :func:`branch_log_variance` and :func:`moment_maps` for K components and width W:
+    about :data:`CHUNK_VALUES` raw values, at least one row."""
+    return max(1, CHUNK_VALUES // (4 * int(k) * max(1, int(w))))
+
+
 def softplus(x: np.ndarray) -> np.ndarray:
-    """``F.softplus(x)`` (beta 1, threshold 20: ``x`` itself above 20), float32. ``log1p(u)`` of ``u = exp(x)`` is
-    ``log(w) - ((w - 1) - u) / w`` with ``w = 1 + u`` rounded (the correction of the rounding in ``1 + u``; within
-    4e-7 relative of the float64 value): numpy's vectorised ``log`` instead of its scalar ``log1p``."""
-    one, top = np.float32(1.0), np.float32(20.0)
-    u = np.minimum(x, top)
-    np.exp(u, out=u)
-    w = u + one
-    c = w - one
-    c -= u
-    c /= w
-    np.log(w, out=w)
-    w -= c
-    return np.where(x > top, x, w)
+    """``F.softplus(x)`` (beta 1, threshold 20: ``x`` itself above 20), float32: ``log1p(exp(min(x, 20)))`` by
+    stereo_unc.classical.fastmath (within 4e-7 relative of the float64 value), and ``x`` where that is larger
+    (above 20, where the softplus of 20 rounds to 20; below, the softplus is above ``x``)."""
+    u = fastmath.minimum(x, 20.0)
+    fastmath.exp(u, out=u)
+    fastmath.log1p(u, out=u)
+    return np.maximum(u, x, out=u)
 
 
 def log_softmax(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """``F.log_softmax(x, axis)``: ``x - max - log(sum(exp(x - max)))``."""
     z = x - x.max(axis, keepdims=True)
-    return z - np.log(np.exp(z).sum(axis, keepdims=True))
+    return z - fastmath.log(fastmath.exp(z).sum(axis, keepdims=True))
 
 
 @dataclass(frozen=True)
@@ -107,12 +109,30 @@ class PixelMoments:
 
     @property
     def p(self) -> np.ndarray:
-        return np.exp(self.log_p)
+        return fastmath.exp(self.log_p)
 
     @property
     def component(self) -> np.ndarray:
-        """``argmax_k p_k``, the FIRST of equal maxima (as ``log_p.max(1).indices``)."""
-        return self.log_p.argmax(0)
+        """``argmax_k p_k``, the FIRST of equal maxima (as ``log_p.max(1).indices``; :func:`first_argmax`)."""
+        return first_argmax(self.log_p)
+
+
+def first_argmax(x: np.ndarray) -> np.ndarray:
+    """``x.argmax(0)`` of finite ``x`` [K, ...] as int16 (the first of equal maxima), by K whole-map comparisons:
+    numpy's argmax along a leading axis visits one pixel at a time, about 20x slower."""
+    if x.shape[0] > np.iinfo(np.int16).max:
+        return x.argmax(0)
+    best = x[0].copy()
+    idx = np.zeros(x.shape[1:], np.int16)
+    step = np.empty_like(idx)
+    better = np.empty(x.shape[1:], bool)
+    for k in range(1, x.shape[0]):
+        np.greater(x[k], best, out=better)
+        np.subtract(np.int16(k), idx, out=step)  # idx += better (k - idx): a masked write without numpy's slow one
+        step *= better
+        idx += step
+        np.maximum(best, x[k], out=best)
+    return idx
 
 
 def pixel_moments(mog: np.ndarray, k: int, scale: float = 1.0, alpha_min: float = 1.0, power: float = 0.0,
@@ -128,9 +148,9 @@ def pixel_moments(mog: np.ndarray, k: int, scale: float = 1.0, alpha_min: float 
     check_calibration(scale, power, tail)
     logits, nu_raw, alpha_raw, beta_raw = mog[:k], mog[k : 2 * k], mog[2 * k : 3 * k], mog[3 * k :]
     log_p = log_softmax(logits, 0)
-    p = np.exp(log_p)
+    p = fastmath.exp(log_p)
     nu = softplus(nu_raw) + EPS
-    alpha = np.minimum(float(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
+    alpha = fastmath.minimum(float(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
     beta = softplus(beta_raw) + EPS
     s2 = float(scale * scale)
     if scale != 1.0 and power == 0.0:
@@ -139,7 +159,7 @@ def pixel_moments(mog: np.ndarray, k: int, scale: float = 1.0, alpha_min: float 
     epi_k = ale_k / nu
     ale, epi = (p * ale_k).sum(0), (p * epi_k).sum(0)
     if power != 0.0:  # every variance is linear in beta: the per-pixel factor of rescale
-        f2 = np.power(ale + epi, 2.0 * power) * s2
+        f2 = fastmath.power(ale + epi, 2.0 * power) * s2
         ale, epi = ale * f2, epi * f2
         ale_k, epi_k = ale_k * f2, epi_k * f2
     if tail != 1.0:  # alpha -> t alpha, beta -> t beta after the calibration
@@ -156,22 +176,23 @@ def log_variance(mog: np.ndarray, k: int, alpha_min: float) -> np.ndarray:
     ``log(sum_k p_k beta_k / (alpha_k - 1) (1 + 1 / nu_k) + 1e-6)`` (stereo_unc.mogel.total_variance: the same sum,
     to float rounding, with fewer full-size passes)."""
     logits, nu_raw, alpha_raw, beta_raw = mog[:k], mog[k : 2 * k], mog[2 * k : 3 * k], mog[3 * k :]
-    e = np.exp(logits - logits.max(0, keepdims=True))
+    e = fastmath.exp(logits - logits.max(0, keepdims=True))
     nu = softplus(nu_raw) + EPS
-    alpha = np.minimum(np.float32(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
+    alpha = fastmath.minimum(np.float32(alpha_min) + softplus(alpha_raw) + EPS, ALPHA_MAX)
     beta = softplus(beta_raw) + EPS
     beta /= alpha - np.float32(1.0)
     beta *= np.float32(1.0) + np.float32(1.0) / nu
     beta *= e
     total = beta.sum(0) / e.sum(0)
-    return np.log(total + np.float32(1e-6))
+    return fastmath.log(total + np.float32(1e-6))
 
 
 def branch_log_variance(half: np.ndarray, k: int, alpha_min: float, size: tuple[int, int],
-                        rows: Callable[[int, int], np.ndarray] | None = None, chunk: int = ROW_CHUNK,
+                        rows: Callable[[int, int], np.ndarray] | None = None, chunk: int | None = None,
                         crop: tuple[int, int] | None = None) -> np.ndarray:
     """The log total variance of a head's 1/2-resolution raw output ``half`` [4K,H/2,W/2] after its bilinear
-    upsampling to ``size`` [H,W] (exactly twice the size), ``chunk`` output rows at a time; ``rows(r0, r1)`` gives
+    upsampling to ``size`` [H,W] (exactly twice the size), ``chunk`` output rows at a time (None:
+    :func:`chunk_rows`); ``rows(r0, r1)`` gives
     those rows of the upsampled map (None: stereo_unc.classical.resample.bilinear_rows of ``half``). ``crop``
     (h, w): only the top left h x w of the map is computed and returned (each output pixel depends on its own
     bilinear weights only); None: all of it."""
@@ -181,23 +202,24 @@ def branch_log_variance(half: np.ndarray, k: int, alpha_min: float, size: tuple[
     oh, ow = (hh, ww) if crop is None else (int(crop[0]), int(crop[1]))
     if not (0 < oh <= hh and 0 < ow <= ww):
         raise ValueError(f"branch_log_variance: crop {oh}x{ow} is not inside {hh}x{ww}")
+    step = chunk_rows(k, ww) if chunk is None else int(chunk)
     out = np.empty((oh, ow), np.float32)
     if rows is None:
         def rows(r0: int, r1: int) -> np.ndarray:
             return bilinear_rows(half, (hh, ww), r0, r1)
 
     def one(r0: int) -> None:
-        r1 = min(oh, r0 + chunk)
+        r1 = min(oh, r0 + step)
         out[r0:r1] = log_variance(rows(r0, r1)[..., :ow], k, alpha_min)
 
-    map_chunks(one, range(0, oh, chunk))
+    map_chunks(one, range(0, oh, step))
     return out
 
 
 def moment_maps(rows: Callable[[int, int], np.ndarray], h: int, w: int, k: int, core: tuple[int, int] | None,
                 sums: dict[str, np.ndarray], scale: float, power: float, alpha_min: float,
                 tail: float = 1.0) -> dict[str, np.ndarray]:
-    """Aleatoric, epistemic and component maps of one image [H,W], :data:`ROW_CHUNK` rows at a time from
+    """Aleatoric, epistemic and component maps of one image [H,W], :func:`chunk_rows` rows at a time from
     ``rows(r0, r1)`` (the raw parameters of those rows, [4K, r1 - r0, W]), and into ``sums`` the float64 sums over
     the ``core`` rows that the image-level summary needs (``n``, ``p``, ``epi_k``, ``ale_k``, ``ent``)
     (stereo_unc.inference.predictor.Predictor._moment_maps)."""
@@ -205,9 +227,10 @@ def moment_maps(rows: Callable[[int, int], np.ndarray], h: int, w: int, k: int, 
     epi = np.empty((h, w), np.float32)
     comp = np.empty((h, w), np.int16)
     c0, c1 = core if core is not None else (0, h)
+    step = chunk_rows(k, w)
 
     def one(r0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
-        r1 = min(h, r0 + ROW_CHUNK)
+        r1 = min(h, r0 + step)
         m = pixel_moments(rows(r0, r1), k, scale, alpha_min=alpha_min, power=power, tail=tail)
         ale[r0:r1] = m.aleatoric
         epi[r0:r1] = m.epistemic
@@ -216,13 +239,16 @@ def moment_maps(rows: Callable[[int, int], np.ndarray], h: int, w: int, k: int, 
         if b <= a:
             return None
         p = m.p[:, a:b]
-        return (p.sum((1, 2), dtype=np.float64), m.epistemic_k[:, a:b].sum((1, 2), dtype=np.float64),
-                m.aleatoric_k[:, a:b].sum((1, 2), dtype=np.float64),
-                -float((p * m.log_p[:, a:b]).sum(dtype=np.float64)))
+
+        def total(v: np.ndarray) -> np.ndarray:  # per component: pairwise sums along rows, float64 across them
+            return v.sum(-1).sum(-1, dtype=np.float64)
+
+        return (total(p), total(m.epistemic_k[:, a:b]), total(m.aleatoric_k[:, a:b]),
+                -float(total(p * m.log_p[:, a:b]).sum()))
 
     acc = {key: np.zeros(k, np.float64) for key in ("p", "epi_k", "ale_k")}
     ent = 0.0
-    for part in map_chunks(one, range(0, h, ROW_CHUNK)):  # summed in chunk order, whatever the threads
+    for part in map_chunks(one, range(0, h, step)):  # summed in chunk order, whatever the threads
         if part is not None:
             acc["p"] += part[0]
             acc["epi_k"] += part[1]

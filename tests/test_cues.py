@@ -141,17 +141,19 @@ def test_branch_log_variance_in_row_chunks_equals_the_whole_map():
 
 
 @pytest.mark.parametrize("tail,alpha_min", [(1.0, 1.0), (0.7, 2.0)])
-def test_predictor_moment_maps_in_row_chunks_equal_moments(tail, alpha_min):
-    """Predictor._moment_maps (stereo_unc.mogel_maps, ROW_CHUNK rows at a time) against mogel.moments on the whole map,
+def test_predictor_moment_maps_in_row_chunks_equal_moments(tail, alpha_min, monkeypatch):
+    """Predictor._moment_maps (stereo_unc.mogel_maps, chunk_rows rows at a time) against mogel.moments on the whole map,
     core rows included (the sums behind the image-level summary); with the tail calibration too."""
-    from stereo_unc import mogel
+    from stereo_unc import mogel, mogel_maps
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.mogel_maps import ROW_CHUNK
 
     p = Predictor.__new__(Predictor)
     p.K, p.calibration_scale, p.calibration_power, p.calibration_tail = 4, 1.2, 0.0, tail
     g = torch.Generator().manual_seed(5)
-    h, w = ROW_CHUNK * 2 + 11, 9
+    w = 9
+    monkeypatch.setattr(mogel_maps, "CHUNK_VALUES", 4 * 4 * w * 16)  # 16 rows a chunk: the core spans chunks
+    assert mogel_maps.chunk_rows(4, w) == 16
+    h = 16 * 8 + 11
     nchw = torch.randn(1, 1 + 4 * 4, h, w, generator=g, dtype=torch.float32) * 2
     sums: dict = {}
     chw = nchw[0, 1:].numpy()

@@ -118,12 +118,18 @@ def test_numpy_steps_match_pytorchs_operators():
     assert got.dtype == np.float32
     np.testing.assert_allclose(got, ref, rtol=5e-7, atol=0)
     np.testing.assert_allclose(got, F.softplus(torch.from_numpy(x)).numpy(), rtol=1e-6, atol=0)
+    assert np.isnan(mogel_maps.softplus(np.full(64, np.nan, np.float32))).all()  # NaN in, NaN out
     mog = rng.standard_normal((4 * 3, 5, 6)).astype(np.float32) * 3
     got = mogel_maps.pixel_moments(mog, 3, 1.7, alpha_min=2.0, power=0.3)
     ref = mogel.pixel_moments(torch.from_numpy(mog)[None], 3, 1.7, alpha_min=2.0, power=0.3)
     np.testing.assert_allclose(got.aleatoric, ref.aleatoric[0].numpy(), rtol=1e-5)
     np.testing.assert_allclose(got.epistemic, ref.epistemic[0].numpy(), rtol=1e-5)
     np.testing.assert_array_equal(got.component, ref.component[0].numpy())
+    ties = np.zeros((5, 3, 4), np.float32)
+    ties[2], ties[4] = 1.0, 1.0  # the first of equal maxima, as torch's max(...).indices and numpy's argmax
+    ties[:, 0, 0] = [0.0, 3.0, 3.0, -1.0, 2.0]
+    np.testing.assert_array_equal(mogel_maps.first_argmax(ties), ties.argmax(0))
+    np.testing.assert_array_equal(mogel_maps.first_argmax(mog[:3]), mog[:3].argmax(0))
     half = rng.standard_normal((4 * 3, 4, 5)).astype(np.float32)
     up = F.interpolate(torch.from_numpy(half)[None], size=(8, 10), mode="bilinear", align_corners=False)
     m = mogel.pixel_moments(up, 3, alpha_min=2.0)

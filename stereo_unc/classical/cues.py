@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stereo_unc.classical import fastmath
 from stereo_unc.classical.rows import hole_distance
 
 #: LR difference given to pixels whose match has no right-view value (SGBM hole, outside the view)
@@ -74,7 +75,7 @@ def cue_features(left: np.ndarray, d0: np.ndarray, valid: np.ndarray, gamma: np.
     out = np.empty((*d0.shape[:-2], N_BASE_CUES + at_gamma.shape[-3], *d0.shape[-2:]), np.float32)
     for i, d in enumerate((sgbm_left, gamma)):
         lr = lr_difference(d, d_right)
-        out[..., 2 * i, :, :] = np.log1p(np.minimum(np.nan_to_num(lr, nan=LR_MISSING), LR_MISSING)) / f32(2.0)
+        out[..., 2 * i, :, :] = fastmath.log1p(np.minimum(np.nan_to_num(lr, nan=LR_MISSING), LR_MISSING)) / f32(2.0)
         out[..., 2 * i + 1, :, :] = ~np.isfinite(lr)
     mean = avg_pool_same(grey, 7)
     sq = avg_pool_same(grey * grey, 7)
@@ -84,12 +85,12 @@ def cue_features(left: np.ndarray, d0: np.ndarray, valid: np.ndarray, gamma: np.
     x = np.arange(w, dtype=np.float32)
     quarter, one = f32(4.0), f32(1.0)
     out[..., 4, :, :] = valid
-    out[..., 5, :, :] = np.log1p(hole_distance(valid)) / quarter
-    out[..., 6, :, :] = np.log(std + f32(1e-3)) / quarter + one
-    out[..., 7, :, :] = np.log(gx + f32(1e-3)) / quarter + one
+    out[..., 5, :, :] = fastmath.log1p(hole_distance(valid)) / quarter
+    out[..., 6, :, :] = fastmath.log(std + f32(1e-3)) / quarter + one
+    out[..., 7, :, :] = fastmath.log(gx + f32(1e-3)) / quarter + one
     out[..., 8, :, :] = mean * f32(2.0) - one
     out[..., 9, :, :] = np.tanh((x - gamma) / f32(16.0))
-    out[..., 10, :, :] = np.log1p(np.maximum(gamma, f32(0.0))) / quarter
+    out[..., 10, :, :] = fastmath.log1p(np.maximum(gamma, f32(0.0))) / quarter
     out[..., 11, :, :] = np.clip(log_var, f32(-12.0), f32(16.0)) / f32(8.0)
     out[..., N_BASE_CUES:, :, :] = at_gamma
     return out
