@@ -98,18 +98,15 @@ def log_softmax(x: np.ndarray, axis: int = 0) -> np.ndarray:
 
 @dataclass(frozen=True)
 class PixelMoments:
-    """stereo_unc.mogel.PixelMoments for one image: ``log_p``, ``aleatoric_k``, ``epistemic_k`` [K, ...];
-    ``aleatoric``, ``epistemic`` [...]."""
+    """stereo_unc.mogel.PixelMoments for one image: ``log_p``, ``p`` (its exp), ``aleatoric_k``, ``epistemic_k``
+    [K, ...]; ``aleatoric``, ``epistemic`` [...]."""
 
     log_p: np.ndarray
+    p: np.ndarray
     aleatoric_k: np.ndarray
     epistemic_k: np.ndarray
     aleatoric: np.ndarray
     epistemic: np.ndarray
-
-    @property
-    def p(self) -> np.ndarray:
-        return fastmath.exp(self.log_p)
 
     @property
     def component(self) -> np.ndarray:
@@ -118,8 +115,8 @@ class PixelMoments:
 
 
 def first_argmax(x: np.ndarray) -> np.ndarray:
-    """``x.argmax(0)`` of finite ``x`` [K, ...] as int16 (the first of equal maxima), by K whole-map comparisons:
-    numpy's argmax along a leading axis visits one pixel at a time, about 20x slower."""
+    """``x.argmax(0)`` of finite ``x`` [K, ...] as int16 (the first of equal maxima), by K whole-map comparisons
+    (numpy's argmax along a leading axis visits one pixel at a time)."""
     if x.shape[0] > np.iinfo(np.int16).max:
         return x.argmax(0)
     best = x[0].copy()
@@ -168,7 +165,7 @@ def pixel_moments(mog: np.ndarray, k: int, scale: float = 1.0, alpha_min: float 
         ale_k = (t * beta_cal) / (t * alpha - 1.0)
         epi_k = ale_k / nu
         ale, epi = (p * ale_k).sum(0), (p * epi_k).sum(0)
-    return PixelMoments(log_p=log_p, aleatoric_k=ale_k, epistemic_k=epi_k, aleatoric=ale, epistemic=epi)
+    return PixelMoments(log_p=log_p, p=p, aleatoric_k=ale_k, epistemic_k=epi_k, aleatoric=ale, epistemic=epi)
 
 
 def log_variance(mog: np.ndarray, k: int, alpha_min: float) -> np.ndarray:

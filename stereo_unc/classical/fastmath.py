@@ -1,13 +1,12 @@
 """Elementwise ``exp``, ``log``, ``log1p``, ``power`` and ``minimum`` with a constant of float32 arrays through
 OpenCV's vectorised kernels.
 
-numpy's float32 ``exp`` / ``log`` run at about 5-8 ns a value on this project's CPUs and its ``log1p`` at about
-25 ns; ``cv2.exp`` / ``cv2.log`` take about 1 ns, within 3e-7 relative (``exp``) and 2e-7 absolute (``log``) of the
-float64 values; numpy's ``minimum`` of an array and a constant takes about 1.6 ns a value, ``cv2.min`` 0.2 (the
-same values). The moments of the MoG-EL maps (stereo_unc.mogel_maps) and the cue maps (stereo_unc.classical.cues)
-are mostly these functions and call them from here. float32 arrays of any layout go through OpenCV (so a value's result
-never depends on the chunk or the view it comes in); other dtypes, and arrays too big for OpenCV's int32 sizes,
-go to numpy.
+OpenCV's float32 kernels are several times faster than numpy's (whose ``log1p`` and ``minimum`` with a constant
+are not vectorised), within 3e-7 relative (``exp``) and 2e-7 absolute (``log``) of the float64 values; ``min``
+gives the same values. The moments of the MoG-EL maps (stereo_unc.mogel_maps) and the cue maps
+(stereo_unc.classical.cues) are mostly these functions and call them from here. float32 arrays of any layout go
+through OpenCV (so a value's result never depends on the chunk or the view it comes in); other dtypes, and arrays
+too big for OpenCV's int32 sizes, go to numpy.
 """
 
 from __future__ import annotations
@@ -61,7 +60,7 @@ def log(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 def power(x: np.ndarray, c: float) -> np.ndarray:
     """``x ** c`` of ``x > 0`` (float32: ``exp(c log x)`` by the kernels above, within about 1e-6 relative for
-    ``|c log x| < 5``; numpy's float32 ``power`` takes about 15 ns a value)."""
+    ``|c log x| < 5``)."""
     if x.dtype != np.float32:
         return np.power(x, c)
     y = log(x)

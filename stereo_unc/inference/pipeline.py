@@ -144,6 +144,7 @@ def no_range(meta: dict[str, Any]) -> None:
     return None
 
 
-def is_calibrated(scale: float, power: float, tail: float) -> bool:
-    """Whether a stored calibration (stereo_unc.mogel.rescale: ``scale``, ``power``, ``tail``) changes anything."""
-    return (float(scale), float(power), float(tail)) != (1.0, 0.0, 1.0)
+def is_calibrated(scale: float, power: float, tail: float, texture_power: float = 0.0) -> bool:
+    """Whether a stored calibration (stereo_unc.mogel.rescale: ``scale``, ``power``, ``tail``; the per-image
+    ``texture_power`` of stereo_unc.mogel_maps.image_scale) changes anything."""
+    return (float(scale), float(power), float(tail), float(texture_power)) != (1.0, 0.0, 1.0, 0.0)

@@ -189,8 +189,8 @@ class Predictor:
     @property
     def calibrated(self) -> bool:
         """Whether the predictive distribution is rescaled (a calibration other than the identity)."""
-        return bool(self.K) and (is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
-                                 or self.calibration_texture_power != 0.0)
+        return bool(self.K) and is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail,
+                                              self.calibration_texture_power)
 
     def _image_scale(self) -> float:
         """The calibration scale of the image under way (stereo_unc.mogel_maps.image_scale of its texture)."""

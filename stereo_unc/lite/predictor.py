@@ -128,8 +128,8 @@ class LitePredictor:
         md = search_range(left, right, max_disp, sx, meta)  # the hybrid needs a range: its pipelines estimate one
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
-        calibrated = (is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail)
-                      or self.calibration_texture_power != 0.0)
+        calibrated = is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail,
+                                   self.calibration_texture_power)
         return finish_prediction(pred, md, meta, (W, H), sx if scale != 1.0 else 1.0, timings, t_all,
                                  self.describe(), pipeline_record(self.pipeline, max_disp, calibrated=calibrated))
 
