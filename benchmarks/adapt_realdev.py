@@ -99,10 +99,11 @@ def per_pair(report: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def blend_ceiling(cache: Path) -> str:
+def blend_ceiling(cache: Path, refined: bool) -> str:
     """What refitting the cue head can reach at most on the cached (fit + selection) pairs: EPE and bad-3 of the
     refinement's answer, of SGBM's kept matches (devkit-filled) and of the per-pixel better of the two (the blend
-    with a perfect weight), pooled over GT pixels."""
+    with a perfect weight), pooled over GT pixels. ``refined``: the cue head was fitted on the second cache (the
+    fine-tuned refinement's; the first holds the refinement's inputs)."""
     import numpy as np
 
     from stereo_unc.training.cue_fit import alt_of, load_cached
@@ -111,6 +112,8 @@ def blend_ceiling(cache: Path) -> str:
     n = 0
     for p in sorted(cache.glob("*.npz")):
         s = load_cached(p)
+        if refined and s.refine_in is not None:  # the first cache: the base refinement's answer
+            continue
         ok = np.isfinite(s.gt)
         g, a = np.abs(s.gamma[ok] - s.gt[ok]), np.abs(alt_of(s)[ok] - s.gt[ok])
         for k, e in (("gamma", g), ("kept", a), ("oracle", np.minimum(g, a))):
@@ -139,13 +142,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tag", default="", help="suffix of the results file (adapt_<case><tag>.md)")
     ap.add_argument("--overwrite", action="store_true", help="replace existing results files")
     ap.add_argument("--no-gt", action="store_true", help="adapt without reading GT (scored with GT afterwards)")
+    ap.add_argument("--threads", type=int, default=1, help="CPU threads of the adaptation")
+    ap.add_argument("--refine-lr", type=float, default=AdaptConfig.refine_lr)
+    ap.add_argument("--refine-warmup", type=int, default=AdaptConfig.refine_warmup)
+    ap.add_argument("--no-refine", action="store_true", help="with GT: fit only the cue head (no refinement stage)")
     ap.add_argument("--panels", type=Path, default=None, help="oakd: write the held-out pairs' panels here")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     if a.case == "oakd":
         return oakd(a, argv)
     samples, key, val = (road_pairs if a.case == "road" else indoor_pairs)(a.root)
-    cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr, gt="off" if a.no_gt else "auto")
+    cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr, gt="off" if a.no_gt else "auto",
+                      refine=not a.no_refine, threads=a.threads, refine_lr=a.refine_lr,
+                      refine_warmup=a.refine_warmup)
     out = a.work / f"{a.case}{a.tag}.pt"
     res = adapt(samples, out, cfg, key, overwrite=True, keep_state=True,
                 log=lambda m: print(m, flush=True), source={"benchmark": f"adapt_realdev.py {a.case}"})
@@ -164,7 +173,12 @@ def main(argv: list[str] | None = None) -> None:
         scored.update(base=rep["base"], adapted=rep["adapted"])
         unsup = None
     cmd = "python benchmarks/adapt_realdev.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    fit = rep["fit"]
+    fit, ref = rep["fit"], rep.get("refine")
+    ref_line = ("" if not ref else
+                f"Refinement stage: {ref['steps']} steps in {ref['fit_minutes']} min, step {ref['best_step']} kept "
+                "(0 = the base refinement); selection history (gamma on the selection pairs, pooled): " + json.dumps(
+                    [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in h.items()} for h in ref["history"]])
+                + ". Cue head:")
     gt_note = ("without GT: adapt read none; the held-out GT was read afterwards by this script to score"
                if a.no_gt else "with GT")
     text = "\n".join([
@@ -172,11 +186,11 @@ def main(argv: list[str] | None = None) -> None:
         f"Command: `{cmd}`", "",
         f"Held-out pairs ({len(rep['held_out'])}): {', '.join(rep['held_out'])}. "
         f"Fit pairs: {len(rep['split']['fit'])}; selection / calibration pairs: {', '.join(rep['split']['select'])}.",
-        f"Base: {rep['base_weights']['spec']} (sha256 {rep['base_weights']['sha256'][:12]}...). Fit: "
+        f"Base: {rep['base_weights']['spec']} (sha256 {rep['base_weights']['sha256'][:12]}...). {ref_line} Fit: "
         f"{fit['steps']} steps in {fit['fit_minutes']} min, best step {fit['best_step']} (selection "
         f"{fit['best_selection']:.4f}); calibration scale {rep['calibration']['scale']:.4f}, power "
         f"{rep['calibration']['power']}, tail {rep['calibration']['tail']}; whole run {rep['minutes_total']} min "
-        "(1 thread, a shared 2-core CPU).", "",
+        f"({a.threads} thread(s), a shared 2-core CPU).", "",
         "Pooled over the held-out pixels (KITTI-style definitions as `eval` uses for generic folders: EPE, bad-t = "
         "|err| > t px, D1 = devkit rule); `_mean` = mean over pairs; Spearman(total, |err|) and AUSE-EPE: mean "
         "over pairs; coverage of the 68 / 95 % intervals pooled over pixels.", "",
@@ -185,7 +199,7 @@ def main(argv: list[str] | None = None) -> None:
         "predictive distribution, so no coverage).", "",
         rep["verdict"] + ("; written." if res.written else "; not written."), "",
         *([unsup_table(unsup), ""] if unsup else []),
-        *([] if a.no_gt else [blend_ceiling(A_state(out) / "cache"), ""]),
+        *([] if a.no_gt else [blend_ceiling(A_state(out) / "cache", bool(ref and ref["best_step"])), ""]),
         per_pair(scored), "",
         "Selection history (selection pairs): " + json.dumps(
             [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in h.items()} for h in fit["history"]]),

@@ -79,7 +79,8 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
     validity 0 / 1) and ``d_right`` SGBM's right-view disparity (NaN = none), [H,W]. Returns ``disp`` (the refined
     disparity gamma, with ``cue_blend`` the cue head's blend of it with the kept prior, [H,W]), ``prior`` (d0
     clamped at 0) and ``mog_half`` (raw MoG-EL parameters [4K,ceil(H/2),ceil(W/2)], alpha floor not applied);
-    with ``keep_cues`` also ``cues``, the cue head's input maps [C,H,W]."""
+    with ``keep_cues`` also ``cues``, the cue head's input maps [C,H,W], and ``refine_in``, the refinement U-Net's
+    input maps [C',H,W] before padding (what stereo_unc.training.adapt_refine fine-tunes the refinement on)."""
     h, w = d0.shape
     d0 = np.maximum(d0, np.float32(0.0))
     r = int(cfg.radius)
@@ -96,6 +97,7 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
             parts.append(border_inputs(d0, nb))
     x = np.concatenate(parts, 0)
     del parts, cost
+    refine_in = x if keep_cues else None
     mult = 2 ** int(cfg.levels)
     ph, pw = (-h) % mult, (-w) % mult
     x = pad_replicate(x, ph, pw)
@@ -123,4 +125,5 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
     out = {"disp": gamma.astype(np.float32, copy=False), "prior": d0, "mog_half": cue_half[: 4 * k]}
     if keep_cues:
         out["cues"] = cues
+        out["refine_in"] = refine_in
     return out

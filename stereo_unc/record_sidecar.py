@@ -146,11 +146,13 @@ def adapted_record(out: Path, digest: str, base: Any, model: Any, report: dict[s
     cfg = {k: v for k, v in load_safely(out)["model_config"].items() if v is not None}
     b, a = report["base"]["summary"], report["adapted"]["summary"]
     selfsup = report.get("mode") == "self-supervised"
-    what = ("refit without GT (photometric; the base calibration kept)" if selfsup else
-            "and calibration refit with GT")
+    refined = bool((report.get("refine") or {}).get("best_step"))
+    what = ("its cue head refit without GT (photometric; the base calibration kept)" if selfsup else
+            "its refinement U-Net fine-tuned, its cue head and calibration refit with GT" if refined else
+            "its cue head and calibration refit with GT")
     rec: dict[str, Any] = {
         "name": out.stem, "kind": "network", "default": False,
-        "description": (f"{base_name} with its cue head {what} on the user's pairs by stereo-unc "
+        "description": (f"{base_name} with {what} on the user's pairs by stereo-unc "
                         f"adapt ({len(report['split']['fit'])} fit, {len(report['split']['select'])} select, "
                         f"{len(report['held_out'])} held out). {report['verdict']}."),
         "licence": licence, "architecture": "hybrid-sgbm", "file": out.name, "sha256": digest,
@@ -162,6 +164,8 @@ def adapted_record(out: Path, digest: str, base: Any, model: Any, report: dict[s
                   "held_out": report["held_out"], "seed": report["seed"], "steps": report["fit"]["steps"],
                   "best_step": report["fit"]["best_step"], "fit_minutes": report["fit"]["fit_minutes"],
                   "calibration": {k: report["calibration"][k] for k in ("scale", "power", "tail")},
+                  **({"refine_steps": report["refine"]["steps"], "refine_best_step": report["refine"]["best_step"],
+                      "refine_minutes": report["refine"]["fit_minutes"]} if report.get("refine") else {}),
                   "source": report.get("source", {})},
         "report": {"pairs": "held-out pairs (never fitted, selected or calibrated on)", "base": b, "adapted": a,
                    "better": report["better"]},

@@ -15,18 +15,22 @@ S = TypeVar("S")
 _POOL: dict[int, ThreadPoolExecutor] = {}
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def workers() -> int:
     """Threads for the chunked numpy work: OpenCV's thread count (``--threads``, else the cores it found), at most
     the CPUs this process may run on."""
-    import os
-
     import cv2
 
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    return max(1, min(cpus, cv2.getNumThreads()))
+    return max(1, min(available_cpus(), cv2.getNumThreads()))
 
 
 def map_chunks(fn: Callable[[S], T], items: Sequence[S]) -> list[T]:

@@ -68,7 +68,8 @@ def adapt_cmd(
                             "--val-every-th pair)."),
     val_every: int = typer.Option(4, "--val-every", help="Hold out every N-th pair (index % N == N - 1)."),
     base: str = typer.Option("default", "--base", help="Weights to adapt (a name or a path; needs a cue head)."),
-    threads: int = typer.Option(1, "--threads", help="CPU threads for torch and OpenCV."),
+    threads: int = typer.Option(None, "--threads", help="CPU threads for torch and OpenCV (default: all the CPUs "
+                                "this process may use)."),
     json_path: str = typer.Option(None, "--json", help=JSON_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing -o (and its record, --json)."),
     fresh: bool = typer.Option(False, "--fresh", help="Discard the saved state beside -o and start over."),
@@ -76,6 +77,8 @@ def adapt_cmd(
     no_gt: bool = typer.Option(False, "--no-gt", help="Adapt without reading any GT, even where the layout has it "
                                "(self-supervised: the census cost of the left view against the right one; the base "
                                "calibration is kept). Pairs without any GT are adapted this way anyway."),
+    no_refine: bool = typer.Option(False, "--no-refine", help="With GT: refit only the cue head and the calibration "
+                                   "(by default the refinement U-Net is fine-tuned first, on half the time)."),
 ) -> None:
     """Fit the model to your camera: refit the cue head (and, with GT, the calibration) on your pairs, report
     default vs adapted on held-out pairs, and write the adapted weights only when they are not worse."""
@@ -90,12 +93,16 @@ def adapt_cmd(
                        gt_scale=gt_scale)
     key = spec.dataset
     check_json_target(json_path, overwrite)
+    if threads is None:
+        from stereo_unc.classical.parallel import available_cpus
+
+        threads = available_cpus()
     if threads < 1:
         raise OptionError(f"--threads must be >= 1, got {threads}")
     samples = open_samples(spec)
     names = tuple(v.strip() for v in (val or "").split(",") if v.strip())
     cfg = AdaptConfig(minutes=minutes, seed=seed, val_every=val_every, val=names, base=base, threads=threads,
-                      gt="off" if no_gt else "auto")
+                      gt="off" if no_gt else "auto", refine=not no_refine)
     split_pairs([s.name for s in samples], val_every, names)  # too few pairs / bad --val: refused before any work
     uses_gt(samples, cfg.gt)  # a mix of pairs with and without GT: refused before any work
     con = Console(stderr=True)
@@ -107,7 +114,8 @@ def adapt_cmd(
 
         def progress(stage: str, done: float, total: float) -> None:
             if stage not in tasks:
-                label = {"cache": "caching pairs", "fit": "fitting (s)"}.get(stage, stage)
+                label = {"cache": "caching pairs", "fit": "fitting the cue head (s)",
+                         "refine": "fine-tuning the refinement (s)"}.get(stage, stage)
                 tasks[stage] = bar.add_task(label, total=total)
             bar.update(tasks[stage], completed=done, total=total)
 

@@ -110,7 +110,7 @@ class Predictor:
         self._interval_s = 0.0  # seconds it spent on them
         self._keep_cues = False  # predict_cues under way: the cue head's input maps are kept
         self._stacks: TorchStacks | None = None  # the conv stacks of a numpy_forward model
-        self._kept: tuple[np.ndarray, np.ndarray] | None = None  # (cues [C,H,W], prior [H,W]) of predict_cues
+        self._kept: dict[str, np.ndarray] | None = None  # the maps predict_cues returns
         where = f"weights {self.loaded.source}"
         self.pipeline = pipeline_for(self.family, self.loaded.pipeline, photometric, where)
         if not self.pipeline.calibration:  # the predictive distribution as the network outputs it
@@ -267,19 +267,22 @@ class Predictor:
             self._levels = ()
 
     def predict_cues(self, left: np.ndarray, right: np.ndarray,
-                     max_disp: int | None = None) -> tuple[Prediction, np.ndarray, np.ndarray]:
-        """:meth:`predict` of a cue-head hybrid (untiled), with the cue head's input maps [C,H,W] and the SGBM
-        prior it read [H,W] (float32, at the working size): what stereo_unc.training.cue_fit caches to fit a
-        head."""
+                     max_disp: int | None = None) -> tuple[Prediction, dict[str, np.ndarray]]:
+        """:meth:`predict` of a cue-head hybrid (untiled), with the maps its network read, float32 at the working
+        size: ``cues``, the cue head's input maps [C,H,W] (what stereo_unc.training.cue_fit caches to fit a
+        head); ``prior``, the SGBM prior [H,W]; ``refine_in``, the refinement U-Net's input maps [C',H,W]
+        (stereo_unc.training.adapt_refine)."""
         if self.model is None or getattr(self.model, "cue", None) is None:
             raise OptionError(f"weights {self.loaded.name} have no cue head: no cue maps to keep")
         self._keep_cues = True
         try:
             pred = self.predict(left, right, max_disp=max_disp)
-            cues, prior = self._kept
+            kept = self._kept
         finally:
             self._keep_cues, self._kept = False, None
-        return pred, cues, prior
+        if kept is None:
+            raise OptionError(f"weights {self.loaded.name} ran no cue-head forward: no cue maps to keep")
+        return pred, kept
 
     def _predict(self, left: np.ndarray, right: np.ndarray, max_disp: int | None, scale: float,
                  keep_params: bool, tile_rows: int | None, tile_overlap: int | None) -> Prediction:
@@ -402,8 +405,8 @@ class Predictor:
             out = self.forward(lt, rt, md, prior)
         i = index
         maps: dict[str, np.ndarray] = {"disparity": out["disp"][i].float().cpu().numpy()}
-        if "cues" in out:  # predict_cues: the cue maps and the prior of this (untiled) image
-            self._kept = (out["cues"][i].float().cpu().numpy(), out["prior"][i].float().cpu().numpy())
+        if "cues" in out:  # predict_cues: the maps the network read on this (untiled) image
+            self._kept = {n: out[n][i].float().cpu().numpy() for n in ("cues", "prior", "refine_in") if n in out}
         if "occ" in out:
             maps["occlusion"] = out["occ"][i].float().cpu().numpy()
         if self.K and "mog_half" in out:  # a cue-head hybrid: parameters at 1/2 resolution (mog_half)

@@ -362,15 +362,7 @@ class HybridStereo(nn.Module):
         if self.head is None:
             del f0
         assert res is not None
-        res = res[..., :h, :w]
-        delta = self.cfg.residual_scale * res
-        bound = self.cfg.trusted_residual
-        hole = self.cfg.hole_residual
-        if bound > 0 or hole > 0:
-            b_t = bound * torch.tanh(delta / bound) if bound > 0 else delta
-            b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
-            delta = torch.where(valid > 0.5, b_t, b_h)
-        gamma = (d0 + delta).clamp(min=0.0)
+        gamma = refined_disparity(self.cfg, d0, res[..., :h, :w], valid)
         if self.unc is not None or self.head is not None or self.cue is not None:
             # matching evidence at the answer: census cost around gamma and the size of the residual
             g = gamma.detach()
@@ -460,6 +452,19 @@ class HybridStereo(nn.Module):
                                                 for m in to_numpy(mog)])[:, None], mog)
         cues = cue_features(left, d0, valid, gamma.detach(), prior_right.to(left.dtype), at_gamma, log_var)
         return self.cue.half(cues)
+
+
+def refined_disparity(cfg: HybridConfig, d0: torch.Tensor, res: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The refinement's answer gamma = max(d0 + delta, 0) from its raw residual ``res`` [N,1,H,W]: delta =
+    ``residual_scale * res``, bounded to +-``trusted_residual`` (tanh) where the prior is ``valid`` and to
+    +-``hole_residual`` elsewhere (0 = unbounded). stereo_unc.cue_hybrid.forward is the same in numpy."""
+    delta = cfg.residual_scale * res
+    bound, hole = cfg.trusted_residual, cfg.hole_residual
+    if bound > 0 or hole > 0:
+        b_t = bound * torch.tanh(delta / bound) if bound > 0 else delta
+        b_h = hole * torch.tanh(delta / hole) if hole > 0 else delta
+        delta = torch.where(valid > 0.5, b_t, b_h)
+    return (d0 + delta).clamp(min=0.0)
 
 
 def branch_log_variance(half: torch.Tensor, k: int, alpha_min: float, size: torch.Size | tuple[int, int],

@@ -1,26 +1,30 @@
-"""``stereo-unc adapt``: refit the base model's cue head and calibration on a user's own pairs, with GT or
-without (stereo_unc.training.adapt_selfsup).
+"""``stereo-unc adapt``: refit the base model on a user's own pairs, with GT or without
+(stereo_unc.training.adapt_selfsup).
 
-What is fitted: the classical-cue head of the base weights (stereo_unc.models.cues.CueHead, 34.6 k parameters
-in the default: the per-pixel blend between the refinement's answer and SGBM's kept matches, and the MoG-EL
-uncertainty), then the calibration ``scale * V^power`` with its tail factor (stereo_unc.calibration.fit_scale_power).
-The refinement and the uncertainty branch stay frozen, so one pass of the base model per pair is cached
-(stereo_unc.training.cue_fit.cache_scene) and the head trains on crops of the cache.
+What is fitted, with GT: first the refinement U-Net (stereo_unc.training.adapt_refine: gamma itself, on
+``refine_share`` of the time caching left; only when there are selection pairs to judge it), then the
+classical-cue head of the base weights (stereo_unc.models.cues.CueHead, 34.6 k parameters in the default: the
+per-pixel blend between the refinement's answer and SGBM's kept matches, and the MoG-EL uncertainty), then the
+calibration ``scale * V^power`` with its tail factor (stereo_unc.calibration.fit_scale_power). Without GT only the
+cue head. The uncertainty branch stays frozen. One pass of the model per pair is cached
+(stereo_unc.training.cue_fit.cache_scene, with the refinement's input maps when it is fine-tuned; a second pass
+with the fine-tuned refinement when a step of it was kept) and each stage trains on crops of the cache.
 
 The split is fixed before anything is scored: the pairs in the layout's order, every ``val_every``-th held out
 (index % val_every == val_every - 1), or the named pairs of ``val``. Held-out pairs are read only by the final
 report. Of the remaining pairs every 4th (when there are at least 4) is a selection pair: the fit starts from the
 base head (step 0 is a candidate), the best step on the selection pairs (Spearman(total, |err|) minus EPE / EPE of
-SGBM's kept matches, stereo_unc.training.cue_fit.score) among the steps whose EPE there is not above the base
-head's is kept, and the calibration is fitted on the selection
-pairs (on the fit pairs when there are none), whose errors the head did not train on.
+SGBM's kept matches, stereo_unc.training.cue_fit.score) among the steps whose EPE there is at most ``select_tol``
+above the starting head's and whose score beats the starting head's by ``select_min_gain`` is kept, and the
+calibration is fitted on the selection pairs (on the fit pairs when there are none), whose errors the head did not
+train on.
 
 The report runs the base weights and the adapted weights through the full predictor (photometric steps, range,
 calibration, variance bound) on the held-out pairs and scores them with stereo_unc.evaluation (KITTI-style
 definitions, pooled, as ``eval`` does for generic folders; plus the means over pairs). The adapted weights are
 written only when they are not worse than the base on the held-out pairs (pooled EPE and bad-3).
 
-State lives beside the output (``OUT.adapt/``): the per-pair caches, the plan and a fit checkpoint, so an
+State lives beside the output (``OUT.adapt/``): the per-pair caches, the plan and the fits' checkpoints, so an
 interrupted run resumes where it stopped.
 """
 
@@ -30,7 +34,7 @@ import hashlib
 import json
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -40,6 +44,7 @@ import torch
 
 from stereo_unc import mogel
 from stereo_unc.errors import DatasetError, OptionError, OutputExistsError, WeightsError
+from stereo_unc.training.resumable import Log, Progress
 
 #: the pairs needed: two to fit, one held out
 MIN_PAIRS = 3
@@ -53,8 +58,6 @@ KIND = "user"
 ROW_KEYS = ("EPE", "bad-1", "bad-2", "bad-3", "D1", "EPE_mean", "bad-3_mean", "spearman", "ause_epe", "cov68",
             "cov95")
 
-Progress = Callable[[str, float, float], None]
-Log = Callable[[str], None]
 
 
 @dataclass(frozen=True)
@@ -75,8 +78,14 @@ class AdaptConfig:
     w_l1: float = 0.5
     max_pixels: int = 8192
     select_every_steps: int = 100
-    #: a step is eligible only when its EPE on the selection pairs is not above the starting head's
-    select_rule: str = "epe-not-worse"
+    #: a step is eligible only when its EPE on the selection pairs is at most (1 + select_tol) times the starting
+    #: head's (after a refinement stage the starting head's uncertainty was fitted to another gamma: refitting it
+    #: may move the blend by a few hundredths of a pixel)
+    select_rule: str = "epe-within-tol-min-gain"
+    select_tol: float = 0.005
+    #: and only when its selection score beats the starting head's by at least this (a smaller gain is within what
+    #: a few selection pairs can tell apart)
+    select_min_gain: float = 0.01
     checkpoint_seconds: float = 60.0
     threads: int = 1
     #: "auto": with GT when every pair has it, without when none has; "off": never read GT (self-supervised,
@@ -85,6 +94,12 @@ class AdaptConfig:
     #: without GT: weight of the distillation of the MoG-EL outputs, and of the blend logit, to the base head's
     w_unc: float = 1.0
     w_logit: float = 0.01
+    #: with GT: fine-tune the refinement U-Net first (stereo_unc.training.adapt_refine) on this share of the time
+    #: caching left; the cue head gets the rest
+    refine: bool = True
+    refine_share: float = 0.5
+    refine_lr: float = 1e-4
+    refine_warmup: int = 0
 
 
 @dataclass
@@ -228,10 +243,12 @@ def _digest(obj: Any) -> str:
 
 
 def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any, base_sha: str, cache: Path,
-                progress: Progress | None = None, log: Log | None = None, use_gt: bool = True) -> list[Any]:
-    """Cached base-model passes (stereo_unc.training.cue_fit.CachedScene) of the pairs ``idx``; existing cache
-    files of the same base weights are reused (an interrupted run resumes here). ``use_gt`` False: the GT is not
-    read (the cache's GT map is all unknown)."""
+                progress: Progress | None = None, log: Log | None = None, use_gt: bool = True,
+                refine_inputs: bool = False) -> list[Any]:
+    """Cached passes of ``model`` (stereo_unc.training.cue_fit.CachedScene) over the pairs ``idx``; existing
+    cache files of the same ``base_sha`` (the weights' digest, with a fine-tuned refinement also its digest) are
+    reused (an interrupted run resumes here). ``use_gt`` False: the GT is not read (the cache's GT map is all
+    unknown). ``refine_inputs``: also keep the refinement's input maps (stereo_unc.training.adapt_refine)."""
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.cue_fit import cache_scene, load_cached, save_cached
     from stereo_unc.weights import LoadedWeights
@@ -240,7 +257,7 @@ def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any
     out = []
     for n, i in enumerate(idx):
         s = samples[i]
-        path = cache / f"{_digest([base_sha, s.name, str(s.left_path), use_gt])}.npz"
+        path = cache / f"{_digest([base_sha, s.name, str(s.left_path), use_gt, refine_inputs])}.npz"
         if path.is_file():
             out.append(load_cached(path))
         else:
@@ -248,7 +265,7 @@ def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any
             gt = s.gt if use_gt else np.full(s.left.shape[:2], np.inf, np.float32)
             if gt is None:
                 raise DatasetError(f"pair {s.name} has no GT: adapt with GT needs GT for every pair it fits on")
-            c = cache_scene(pr, s.left, s.right, gt, _max_disp(s, key), KIND, s.name)
+            c = cache_scene(pr, s.left, s.right, gt, _max_disp(s, key), KIND, s.name, refine_inputs)
             save_cached(c, path)
             out.append(c)
             if log:
@@ -286,32 +303,19 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
              progress: Progress | None = None, log: Log | None = None,
              radius: int | None = None) -> tuple[Any, dict[str, Any]]:
     """Train a blending cue head from ``init`` on crops of the ``fit`` scenes for ``budget_s`` seconds of
-    fitting in all (time spent before an interrupt counts) or ``max_steps``, resuming from ``ckpt`` when it
-    belongs to the same plan; returns the best head on the ``select`` scenes (the initial head is step 0; with no
-    selection scenes the last step) and the history. ``radius`` (the model's census window, given without GT):
-    the self-supervised loss and selection of stereo_unc.training.adapt_selfsup instead of GT's."""
-    from stereo_unc.io.checkpoint import save_atomic
+    fitting in all or ``max_steps`` (stereo_unc.training.resumable.run_fit: resumable from ``ckpt`` of the same
+    plan); returns the best head on the ``select`` scenes (the initial head is step 0; with no selection scenes
+    the last step) and the history. ``radius`` (the model's census window, given without GT): the
+    self-supervised loss and selection of stereo_unc.training.adapt_selfsup instead of GT's."""
     from stereo_unc.models.cues import CueHead
     from stereo_unc.training.cue_fit import score
+    from stereo_unc.training.resumable import run_fit
 
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     head = CueHead(int(fit[0].cues.shape[0]), k, width, blend=True)
     head.load_state_dict(init)
     opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
-    step, hist, best, spent = 0, [], None, 0.0
-    if ckpt.is_file():
-        st = torch.load(ckpt, map_location="cpu", weights_only=True)
-        if st.get("plan") == plan_id:
-            head.load_state_dict(st["head"])
-            opt.load_state_dict(st["opt"])
-            step, hist, spent = int(st["step"]), json.loads(st["hist"]), float(st["spent"])
-            best = (float(st["best_sel"]), st["best"], int(st["best_step"]))
-            rng.bit_generator.state = json.loads(st["rng"])
-            torch.set_rng_state(st["torch_rng"])
-            if log:
-                log(f"resumed the fit at step {step} ({spent / 60:.1f} min spent)")
-
     selfsup = radius is not None
     if selfsup:
         from stereo_unc.training import adapt_selfsup as ss
@@ -320,15 +324,19 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
         teacher.load_state_dict(init)
         teacher.eval()
 
-    def loss(s: Any) -> torch.Tensor:
+    def one(s: Any) -> torch.Tensor:
         if selfsup:
             return ss.self_loss(head, teacher, s, rng, (cfg.crop_h, cfg.crop_w), cfg.max_pixels, k, int(radius),
                                 cfg.w_unc, cfg.w_logit)
         return _loss(head, s, rng, cfg, k, alpha_min)
 
-    def evaluate_select() -> float:
-        """The step's selection score; with GT NaN (never chosen) when its EPE on the selection pairs is above the
-        starting head's: a step may trade ranking for accuracy only where the disparity does not get worse."""
+    def loss(step: int) -> torch.Tensor:
+        return sum(one(fit[int(rng.integers(len(fit)))]) for _ in range(cfg.batch)) / cfg.batch
+
+    def evaluate_select(step: int, hist: list[dict[str, Any]]) -> float:
+        """The step's selection score; with GT NaN (never chosen) when its EPE on the selection pairs is more than
+        ``select_tol`` above the starting head's (a step may not trade accuracy for ranking) or its score is not at
+        least ``select_min_gain`` above the starting head's."""
         if selfsup:
             sc = ss.selection_score(head, select, k, alpha_min, int(radius))
             hist.append({"step": step, "selection": sc["selection"], "census_cost": sc["census_cost"]})
@@ -337,48 +345,42 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
         m = sc["mean"].get(KIND, {})
         hist.append({"step": step, "selection": sc["selection"], **{x: m.get(x) for x in
                                                                    ("spearman", "ause_epe", "epe", "epe_alt")}})
-        if hist[-1]["epe"] is not None and hist[-1]["epe"] > hist[0]["epe"]:
+        if step and hist[-1]["epe"] is not None and (
+                hist[-1]["epe"] > hist[0]["epe"] * (1.0 + cfg.select_tol)
+                or sc["selection"] < hist[0]["selection"] + cfg.select_min_gain):
             return float("nan")
         return float(sc["selection"])
 
-    def snapshot() -> dict[str, torch.Tensor]:
-        return {n: v.detach().clone() for n, v in head.state_dict().items()}
+    run = run_fit(head, opt, rng, loss, evaluate_select if select else None, max_steps=cfg.max_steps,
+                  budget_s=budget_s, select_every=cfg.select_every_steps, ckpt=ckpt, plan=plan_id,
+                  checkpoint_seconds=cfg.checkpoint_seconds, phase="fit", progress=progress, log=log)
+    return head, run.to_dict()
 
-    if best is None:
-        best = (evaluate_select(), snapshot(), 0) if select else (float("nan"), snapshot(), 0)
-    t0, last_ck = time.time() - spent, time.time()
-    budget = max(budget_s, 1.0)
 
-    def save() -> None:
-        save_atomic({"plan": plan_id, "head": head.state_dict(), "opt": opt.state_dict(), "step": step,
-                     "hist": json.dumps(hist), "spent": time.time() - t0, "best_sel": best[0], "best": best[1],
-                     "best_step": best[2], "rng": json.dumps(rng.bit_generator.state),
-                     "torch_rng": torch.get_rng_state()}, ckpt)
+def _refine_stage(model: Any, fit_sc: list[Any], sel_sc: list[Any], samples: Sequence[Any], sp: Split, key: str,
+                  base_sha: str, cfg: AdaptConfig, sd: Path, plan_id: str, deadline: float,
+                  progress: Progress | None, log: Log | None) -> tuple[list[Any], list[Any], dict[str, Any]]:
+    """Fine-tune ``model.refine`` in place on the cached fit pairs (stereo_unc.training.adapt_refine) for
+    ``refine_share`` of the time left; when a step beats the base refinement on the selection pairs, cache the
+    pairs again with it (the cue head's maps read its answer). Returns the scenes the cue head fits on and the
+    stage's history."""
+    from stereo_unc.training.adapt_refine import RefineConfig, fit_refine
+    from stereo_unc.training.loop import param_digest
 
-    while step < cfg.max_steps and time.time() - t0 < budget:
-        step += 1
-        opt.zero_grad()
-        total = sum(loss(fit[int(rng.integers(len(fit)))]) for _ in range(cfg.batch)) / cfg.batch
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(head.parameters(), 5.0)
-        opt.step()
-        if select and step % cfg.select_every_steps == 0:
-            sel = evaluate_select()
-            if log:
-                log(json.dumps(hist[-1]))
-            if sel > best[0]:  # an ineligible step (NaN) never replaces the best
-                best = (sel, snapshot(), step)
-        if time.time() - last_ck > cfg.checkpoint_seconds:
-            save()
-            last_ck = time.time()
-        if progress:
-            progress("fit", min(time.time() - t0, budget), budget)
-    if not select:
-        best = (float("nan"), snapshot(), step)
-    save()
-    head.load_state_dict(best[1])
-    return head.eval(), {"steps": step, "best_step": best[2], "best_selection": best[0], "history": hist,
-                         "fit_minutes": round((time.time() - t0) / 60, 2)}
+    rcfg = RefineConfig(lr=cfg.refine_lr, warmup=cfg.refine_warmup, seed=cfg.seed,
+                        checkpoint_seconds=cfg.checkpoint_seconds)
+    budget = max(cfg.refine_share * (deadline - time.time()), MIN_FIT_SECONDS)
+    run = fit_refine(model, fit_sc, sel_sc, rcfg, sd / "refine.pt", plan_id, budget, progress, log)
+    info = run.to_dict()
+    if run.best_step == 0:
+        if log:
+            log("no refinement step beat the base refinement on the selection pairs: it is kept")
+        return [replace(s, refine_in=None) for s in fit_sc], [replace(s, refine_in=None) for s in sel_sc], info
+    if log:
+        log(f"refinement: step {run.best_step} of {run.steps} kept; caching the pairs again with it")
+    tag = f"{base_sha}:refine:{param_digest(model.refine)[:16]}"
+    again = cache_pairs(samples, sp.fit + sp.select, key, model, tag, sd / "cache", progress, log, True)
+    return again[: len(sp.fit)], again[len(sp.fit):], info
 
 
 def calibrate(head: Any, scenes: Sequence[Any], k: int, alpha_min: float, seed: int, pixels: int = 60_000) -> Any:
@@ -534,8 +536,17 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     if log and not use_gt:
         log("no GT read: the cue head learns from the census cost of the left view against the right one; the "
             "base calibration is kept")
-    cached = cache_pairs(samples, sp.fit + sp.select, key, model, lw.sha256, sd / "cache", progress, log, use_gt)
+    refine = use_gt and cfg.refine and bool(sp.select)
+    if use_gt and cfg.refine and not sp.select and log:
+        log(f"no refinement stage: it needs selection pairs (at least {SELECT_EVERY} pairs besides the held-out "
+            "ones) to tell whether fine-tuning helped; the cue head alone is refitted")
+    cached = cache_pairs(samples, sp.fit + sp.select, key, model, lw.sha256, sd / "cache", progress, log, use_gt,
+                         refine_inputs=refine)
     fit_sc, sel_sc = cached[: len(sp.fit)], cached[len(sp.fit):]
+    refined = None
+    if refine:
+        fit_sc, sel_sc, refined = _refine_stage(model, fit_sc, sel_sc, samples, sp, key, lw.sha256, cfg, sd,
+                                                plan_id, deadline, progress, log)
     head, info = fit_head(fit_sc, sel_sc, model.cue.state_dict(), k, width, alpha_min, cfg, sd / "fit.pt", plan_id,
                           max(deadline - time.time(), MIN_FIT_SECONDS), progress, log,
                           radius=None if use_gt else int(model.cfg.radius))
@@ -546,10 +557,12 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
 
         cal = kept_calibration(model)
     cand = sd / "candidate.pt"
+    refine_info = None if refined is None else {x: refined[x] for x in ("steps", "best_step", "fit_minutes")}
     meta = {"adapt": {"base": cfg.base, "base_sha256": lw.sha256, "split": sp.to_dict(names),
                       "calibration": cal.to_dict(), "fit": {**asdict(cfg), **{x: info[x] for x in
                                                                              ("steps", "best_step", "best_selection",
-                                                                              "fit_minutes")}}}}
+                                                                              "fit_minutes")}},
+                      "refine": refine_info}}
     digest = export(model, head, cal, cand, meta, getattr(lw, "pipeline", None))
     held = [samples[i] for i in sp.held]
     if use_gt:
@@ -568,6 +581,7 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
               "base": rep_base, "adapted": rep_new, "better": ok,
               "verdict": sentence, "split": sp.to_dict(names), "calibration": cal.to_dict(),
               "fit": {x: info[x] for x in ("steps", "best_step", "best_selection", "fit_minutes", "history")},
+              "refine": refined,
               "base_weights": {"spec": cfg.base, "sha256": lw.sha256}, "seed": cfg.seed,
               "minutes_total": round((time.time() - t_start) / 60, 2), "source": source or {}}
     res = AdaptResult(report, False, out, info={"candidate": str(cand)})

@@ -47,6 +47,7 @@ class CachedScene:
     d0: np.ndarray | None = None
     alt: np.ndarray | None = None  # derived from d0 (alt_of), not saved
     comp: np.ndarray | None = None  # the comparator's disparity (add_comparator), float32 [H,W]
+    refine_in: np.ndarray | None = None  # the refinement input maps, float16 [C2,H,W] (training.adapt_refine)
 
 
 @dataclass(frozen=True)
@@ -90,13 +91,15 @@ def cue_model(source: str = SOURCE, width: int = 24, blend: bool = False,
 
 
 def cache_scene(predictor: Any, left: np.ndarray, right: np.ndarray, gt: np.ndarray, max_disp: int | None,
-                kind: str, name: str) -> CachedScene:
-    """Run the frozen model once on a pair and keep its cue maps and gamma (the model must have a cue head)."""
-    pred, cue_maps, prior = predictor.predict_cues(left, right, max_disp=max_disp)
-    cues = cue_maps.astype(np.float16)
-    d0 = prior.astype(np.float32)
+                kind: str, name: str, refine_inputs: bool = False) -> CachedScene:
+    """Run the frozen model once on a pair and keep its cue maps and gamma (the model must have a cue head); with
+    ``refine_inputs`` also the refinement's input maps."""
+    pred, maps = predictor.predict_cues(left, right, max_disp=max_disp)
+    cues = maps["cues"].astype(np.float16)
+    d0 = maps["prior"].astype(np.float32)
+    x = maps["refine_in"].astype(np.float16) if refine_inputs else None
     return CachedScene(kind, name, cues, pred.disparity.astype(np.float32), gt.astype(np.float32),
-                       {"max_disp": pred.meta.get("max_disp")}, d0)
+                       {"max_disp": pred.meta.get("max_disp")}, d0, refine_in=x)
 
 
 def _params(raw_mog: torch.Tensor, gamma: torch.Tensor, K: int, alpha_min: float) -> mogel.MoGParams:  # noqa: N803
@@ -310,7 +313,7 @@ def save_cached(s: CachedScene, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.part.npz")
-    extra = {k: v for k, v in (("d0", s.d0), ("comp", s.comp)) if v is not None}
+    extra = {k: v for k, v in (("d0", s.d0), ("comp", s.comp), ("refine_in", s.refine_in)) if v is not None}
     np.savez(tmp, cues=s.cues, gamma=s.gamma, gt=s.gt, kind=s.kind, name=s.name, meta=json.dumps(s.meta), **extra)
     tmp.replace(path)
 
@@ -319,7 +322,8 @@ def load_cached(path: str | Path) -> CachedScene:
     """Read a scene written by :func:`save_cached`."""
     z = np.load(path)
     return CachedScene(str(z["kind"]), str(z["name"]), z["cues"], z["gamma"], z["gt"], json.loads(str(z["meta"])),
-                       z["d0"] if "d0" in z.files else None, comp=z["comp"] if "comp" in z.files else None)
+                       z["d0"] if "d0" in z.files else None, comp=z["comp"] if "comp" in z.files else None,
+                       refine_in=z["refine_in"] if "refine_in" in z.files else None)
 
 
 def cache_range(kind: str, spec: str | None) -> int | None:

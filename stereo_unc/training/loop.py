@@ -278,7 +278,7 @@ def train(cfg: dict[str, Any], run_dir: str | Path, command: str = "",
                                "interrupted": interrupted}
     if world > 1:
         digests: list[Any] = [None] * world
-        dist.all_gather_object(digests, _param_digest(model))
+        dist.all_gather_object(digests, param_digest(model))
         summary["ranks_identical"] = len(set(digests)) == 1
         dist.barrier()
     if own_group:
@@ -311,7 +311,8 @@ def _destroy_process_group() -> None:
     dist.destroy_process_group()
 
 
-def _param_digest(model: torch.nn.Module) -> str:
+def param_digest(model: torch.nn.Module) -> str:
+    """sha256 of a module's parameters and buffers, by name."""
     import hashlib
 
     h = hashlib.sha256()
