@@ -1,5 +1,6 @@
-"""``stereo-unc adapt``: fit the default's cue head (and, with GT, its calibration) to the user's own pairs and
-report, on pairs held out from the fit, whether it beats the default (stereo_unc.training.adapt)."""
+"""``stereo-unc adapt``: fit the default to the user's own pairs (with GT: the refinement U-Net, the cue head and the
+calibration; without: the cue head) and report, on pairs held out from the fit, whether it beats the default
+(stereo_unc.training.adapt)."""
 
 from __future__ import annotations
 
@@ -80,8 +81,9 @@ def adapt_cmd(
     no_refine: bool = typer.Option(False, "--no-refine", help="With GT: refit only the cue head and the calibration "
                                    "(by default the refinement U-Net is fine-tuned first, on half the time)."),
 ) -> None:
-    """Fit the model to your camera: refit the cue head (and, with GT, the calibration) on your pairs, report
-    default vs adapted on held-out pairs, and write the adapted weights only when they are not worse."""
+    """Fit the model to your camera: with GT fine-tune the refinement and refit the cue head and the calibration
+    (without GT: the cue head) on your pairs, report default vs adapted on held-out pairs, and write the adapted
+    weights only when they are not worse."""
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
