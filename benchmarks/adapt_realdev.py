@@ -144,7 +144,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-gt", action="store_true", help="adapt without reading GT (scored with GT afterwards)")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads of the adaptation")
     ap.add_argument("--refine-lr", type=float, default=AdaptConfig.refine_lr)
-    ap.add_argument("--refine-warmup", type=int, default=AdaptConfig.refine_warmup)
     ap.add_argument("--no-refine", action="store_true", help="with GT: fit only the cue head (no refinement stage)")
     ap.add_argument("--panels", type=Path, default=None, help="oakd: write the held-out pairs' panels here")
     a = ap.parse_args(argv)
@@ -153,8 +152,7 @@ def main(argv: list[str] | None = None) -> None:
         return oakd(a, argv)
     samples, key, val = (road_pairs if a.case == "road" else indoor_pairs)(a.root)
     cfg = AdaptConfig(minutes=a.minutes, seed=a.seed, val=val, lr=a.lr, gt="off" if a.no_gt else "auto",
-                      refine=not a.no_refine, threads=a.threads, refine_lr=a.refine_lr,
-                      refine_warmup=a.refine_warmup)
+                      refine=not a.no_refine, threads=a.threads, refine_lr=a.refine_lr)
     out = a.work / f"{a.case}{a.tag}.pt"
     res = adapt(samples, out, cfg, key, overwrite=True, keep_state=True,
                 log=lambda m: print(m, flush=True), source={"benchmark": f"adapt_realdev.py {a.case}"})

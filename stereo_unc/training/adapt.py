@@ -59,7 +59,6 @@ ROW_KEYS = ("EPE", "bad-1", "bad-2", "bad-3", "D1", "EPE_mean", "bad-3_mean", "s
             "cov95")
 
 
-
 @dataclass(frozen=True)
 class AdaptConfig:
     """Settings of one adaptation (defaults: the command line's)."""
@@ -99,7 +98,6 @@ class AdaptConfig:
     refine: bool = True
     refine_share: float = 0.5
     refine_lr: float = 1e-4
-    refine_warmup: int = 0
 
 
 @dataclass
@@ -367,8 +365,7 @@ def _refine_stage(model: Any, fit_sc: list[Any], sel_sc: list[Any], samples: Seq
     from stereo_unc.training.adapt_refine import RefineConfig, fit_refine
     from stereo_unc.training.loop import param_digest
 
-    rcfg = RefineConfig(lr=cfg.refine_lr, warmup=cfg.refine_warmup, seed=cfg.seed,
-                        checkpoint_seconds=cfg.checkpoint_seconds)
+    rcfg = RefineConfig(lr=cfg.refine_lr, seed=cfg.seed, checkpoint_seconds=cfg.checkpoint_seconds)
     budget = max(cfg.refine_share * (deadline - time.time()), MIN_FIT_SECONDS)
     run = fit_refine(model, fit_sc, sel_sc, rcfg, sd / "refine.pt", plan_id, budget, progress, log)
     info = run.to_dict()

@@ -11,7 +11,7 @@ cache:
 
 - loss: smooth-L1 of gamma (stereo_unc.models.hybrid.refined_disparity: d0 plus the bounded residual) to the GT,
   on the GT pixels of random ``crop_h x crop_w`` crops (a crop is drawn again, up to 10 times, until at least 5 %
-  of it has GT); Adam at ``lr`` (after ``warmup`` steps of linear warm-up), seeded;
+  of it has GT); Adam at ``lr``, seeded;
 - selection: every ``select_every`` steps gamma over the whole selection pairs (padded as ``predict`` pads),
   scored by the mean of its pooled EPE and bad-3 relative to the base refinement's; a step is eligible only when
   both are lower (the base refinement is step 0, so a fit that does not help keeps it).
@@ -47,7 +47,6 @@ class RefineConfig:
     """Settings of the refinement stage (defaults: ``adapt``'s)."""
 
     lr: float = 1e-4
-    warmup: int = 0  # steps of linear learning-rate warm-up from 0 (0 = none)
     batch: int = 4
     crop_h: int = 192
     crop_w: int = 384
@@ -137,9 +136,6 @@ def fit_refine(model: Any, fit: Sequence[Any], select: Sequence[Any], cfg: Refin
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
 
     def loss(step: int) -> torch.Tensor:
-        if cfg.warmup:
-            for g in opt.param_groups:
-                g["lr"] = cfg.lr * min(1.0, step / cfg.warmup)
         return crop_loss(model, *crop_batch(fit, rng, cfg))
 
     def evaluate(step: int, hist: list[dict[str, Any]]) -> float:
