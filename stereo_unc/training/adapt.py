@@ -540,6 +540,7 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     cached = cache_pairs(samples, sp.fit + sp.select, key, model, lw.sha256, sd / "cache", progress, log, use_gt,
                          refine_inputs=refine)
     fit_sc, sel_sc = cached[: len(sp.fit)], cached[len(sp.fit):]
+    del cached  # with a refinement stage its scenes are replaced below: no second reference keeps them in memory
     refined = None
     if refine:
         fit_sc, sel_sc, refined = _refine_stage(model, fit_sc, sel_sc, samples, sp, key, lw.sha256, cfg, sd,

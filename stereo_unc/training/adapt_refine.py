@@ -10,8 +10,8 @@ stereo_unc.training.cue_fit.cache_scene, exactly as ``predict`` builds them) and
 cache:
 
 - loss: smooth-L1 of gamma (stereo_unc.models.hybrid.refined_disparity: d0 plus the bounded residual) to the GT,
-  on the GT pixels of random ``crop_h x crop_w`` crops (a crop is drawn again, up to 10 times, until at least 5 %
-  of it has GT); Adam at ``lr``, seeded;
+  on the GT pixels of random ``crop_h x crop_w`` crops (stereo_unc.training.data.crop_origin: redrawn, up to 10
+  times, until more than 5 % of it has GT); Adam at ``lr``, seeded;
 - selection: every ``select_every`` steps gamma over the whole selection pairs (padded as ``predict`` pads),
   scored by the mean of its pooled EPE and bad-3 relative to the base refinement's; a step is eligible only when
   both are lower (the base refinement is step 0, so a fit that does not help keeps it).
@@ -31,10 +31,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from stereo_unc.training.data import crop_origin
 from stereo_unc.training.resumable import FitRun, Log, Progress, run_fit
 
-#: a crop enters the loss when at least this share of it has GT (KITTI's LiDAR GT leaves the top third empty)
-MIN_GT_SHARE = 0.05
 #: the refinement input channel holding the prior's validity (stereo_unc.cue_hybrid.forward's order: the normalised
 #: RGB, log1p(d0) / 4, validity, ...)
 VALID = 4
@@ -97,11 +96,8 @@ def crop_batch(scenes: Sequence[Any], rng: np.random.Generator, cfg: RefineConfi
         s = scenes[int(rng.integers(len(scenes)))]
         hh, ww = s.d0.shape
         ch, cw = min(cfg.crop_h, hh), min(cfg.crop_w, ww)
-        for _ in range(10):
-            y0, x0 = int(rng.integers(0, hh - ch + 1)), int(rng.integers(0, ww - cw + 1))
-            gt = s.gt[y0 : y0 + ch, x0 : x0 + cw]
-            if np.isfinite(gt).mean() >= MIN_GT_SHARE:
-                break
+        y0, x0 = crop_origin(np.isfinite(s.gt), ch, cw, rng)
+        gt = s.gt[y0 : y0 + ch, x0 : x0 + cw]
         xs.append(s.refine_in[:, y0 : y0 + ch, x0 : x0 + cw].astype(np.float32))
         ds.append(s.d0[y0 : y0 + ch, x0 : x0 + cw])
         gs.append(gt)
