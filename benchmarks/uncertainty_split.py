@@ -11,7 +11,10 @@ benchmarks/realdev_eval.py scores it, Middlebury and rescaled copies with the au
    scenes. Per image: the median aleatoric and epistemic variance and the median per-pixel aleatoric share
    a / (a + e); per kind the mean over images and whether each step of sigma raises it (monotone).
 2. ``shift``: the validation scenes clean against benchmarks/unseen_conditions.py's cases (scale:0.5,
-   scale:0.75 by stereo_unc.training.realdev.rescale, grey): the median per-pixel epistemic share e / (a + e).
+   scale:0.75 by stereo_unc.training.realdev.rescale, grey): the median per-pixel epistemic share e / (a + e);
+   with ``--oakd DIR`` also the 12 OAK-D pairs of the ``stereodemo`` package (a camera the model never saw; no
+   GT; ``NAME_left.png`` / ``NAME_right.png`` as benchmarks/adapt_realdev.py reads them), against the clean
+   validation scenes of every kind.
 3. ``borders``: masks from the GT (left view only): *occluded* (a pixel whose ray into the right view is hidden
    by a nearer GT surface, on the GT with its holes filled by the background of their row), *near an edge*
    (within 3 px of a step above 2 px between measured GT pixels of a 3x3 window, or occluded) and *textured
@@ -242,6 +245,17 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
                      **shares(ps.aleatoric, ps.epistemic), **coverage(ps, g2)})
                 if a.samples:
                     save_samples(Path(a.samples) / f"val-{sc.kind}-{sc.name}-{case.replace(':', '')}.npz", ps, l2, g2)
+    if getattr(a, "oakd", None) and "shift" in parts:
+        from stereo_unc.io.images import read_pair
+
+        lefts = sorted(Path(a.oakd).glob("*_left.png"))
+        if not lefts:
+            raise SystemExit(f"--oakd {a.oakd}: no NAME_left.png pairs there")
+        for lp in lefts:
+            left, right = read_pair(str(lp), str(lp.with_name(lp.name.replace("_left", "_right"))))
+            p, sec = predict(left, right, None, False)
+            log({"part": "shift", "kind": "oakd", "name": lp.name.replace("_left.png", ""), "case": "camera",
+                 "seconds": round(sec, 2), **shares(p.aleatoric, p.epistemic)})
     return {"weights": a.weights, "sha256": pr.describe().get("sha256"), "sigmas": sigmas, "rows": rows,
             "summary": summarise(rows, sigmas)}
 
@@ -273,7 +287,16 @@ def summarise(rows: list[dict[str, Any]], sigmas: list[float]) -> dict[str, Any]
                                                   if b is not None and c is not None)}
             out["noise"][kind] = {"sigmas": sigmas, **curve, "monotone": mono}
         sh = [r for r in rows if r["part"] == "shift" and r["kind"] == kind]
-        if sh:
+        if sh and kind == "oakd":
+            clean = [1 - r["aleatoric_share"] for r in rows if r["part"] == "shift" and r["case"] == "clean"]
+            share = [1 - r["aleatoric_share"] for r in sh]
+            out["shift"][kind] = {"camera": {"scenes": len(sh), "epistemic_share": _mean(share),
+                                             "median_epistemic_share": float(np.median(share)),
+                                             "pairs_share_above_clean_mean": int(sum(x > _mean(clean) for x in share)),
+                                             "clean_mean": _mean(clean),
+                                             **{k: _mean([r[k] for r in sh]) for k in
+                                                ("median_aleatoric", "median_epistemic")}}}
+        elif sh:
             rec = {}
             for case in ["clean", *SHIFTS]:
                 rs = [r for r in sh if r["case"] == case]
@@ -345,6 +368,11 @@ def markdown(res: dict[str, Any]) -> str:
                   "| median epistemic | cov68 | cov95 | median q68 px | EPE | Spearman |", "|" + "---|" * 12]
         for kind, c in s["shift"].items():
             for case, r in c.items():
+                if kind == "oakd":
+                    lines.append(f"| {kind} | {case} | {r['scenes']} | {_f(r['epistemic_share'], 4)} | "
+                                 f"{r['pairs_share_above_clean_mean']} above the clean mean {_f(r['clean_mean'], 4)} "
+                                 f"| {_f(r['median_aleatoric'])} | {_f(r['median_epistemic'])} | - | - | - | - | - |")
+                    continue
                 lines.append(f"| {kind} | {case} | {r['scenes']} | {_f(r['epistemic_share'], 4)} | "
                              f"{r.get('scenes_epistemic_share_up', '-')} | {_f(r['median_aleatoric'])} | "
                              f"{_f(r['median_epistemic'])} | {_f(r['cov68'])} | {_f(r['cov95'])} | "
@@ -375,6 +403,7 @@ def main() -> None:
     ap.add_argument("--per-kind", type=int, default=None, help="only the first N validation scenes of each kind")
     ap.add_argument("--weights", default="default")
     ap.add_argument("--root", default=str(SHARED / "real-dev"))
+    ap.add_argument("--oakd", default=None, help="folder of the OAK-D pairs (NAME_left.png / NAME_right.png)")
     ap.add_argument("--samples", default=None,
                     help="also save 3,000 GT pixels of each clean / shifted prediction here (npz: errors, "
                          "half-widths, cues), for fitting a calibration elsewhere")

@@ -52,6 +52,15 @@ class ConvStacks(Protocol):
         """The cue head at 1/2 resolution: raw MoG-EL parameters and the blend logit last [4K+1,ceil(H/2),ceil(W/2)]."""
         ...
 
+    def member(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Refinement ensemble member ``i``'s residual [1,H,W] on the refinement's input (models with members)."""
+        ...
+
+
+def member_names(n: int) -> tuple[str, ...]:
+    """The names of ``n`` refinement ensemble members' conv stacks (and lite graphs): ``member0``, ``member1``, ..."""
+    return tuple(f"member{i}" for i in range(n))
+
 
 def check_supported(cfg: dict[str, Any]) -> None:
     """Refuse (one line) a model configuration this forward does not implement."""
@@ -101,13 +110,8 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
     mult = 2 ** int(cfg.levels)
     ph, pw = (-h) % mult, (-w) % mult
     x = pad_replicate(x, ph, pw)
-    delta = np.float32(cfg.residual_scale) * stacks.refine(x)[0, :h, :w]
-    bound, hole = float(cfg.trusted_residual), float(cfg.hole_residual)
-    if bound > 0 or hole > 0:
-        b_t = np.float32(bound) * np.tanh(delta / np.float32(bound)) if bound > 0 else delta
-        b_h = np.float32(hole) * np.tanh(delta / np.float32(hole)) if hole > 0 else delta
-        delta = np.where(valid > 0.5, b_t, b_h)
-    gamma = np.maximum(d0 + delta, np.float32(0.0))
+    gamma = _refined(cfg, d0, valid, stacks.refine(x)[0, :h, :w])
+    members = [_refined(cfg, d0, valid, stacks.member(i, x)[0, :h, :w]) for i in range(int(getattr(cfg, "members", 0)))]
     at_gamma = np.concatenate([local_cost(bl, br, gamma, offsets), np.tanh((gamma - d0) / np.float32(4.0))[None]], 0)
     del bl, br
     extra = np.concatenate([x, pad_replicate(at_gamma, ph, pw)], 0)
@@ -121,9 +125,33 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
     if cfg.cue_blend:
         logit = bilinear(cue_half[-1:], (h, w))[0]
         alt = kept_prior_fill(d0, valid)
-        gamma = alt + sigmoid(logit) * (gamma - alt)  # the blend a + sigmoid(logit) (gamma - a)
+        wgt = sigmoid(logit)
+        gamma = alt + wgt * (gamma - alt)  # the blend a + sigmoid(logit) (gamma - a)
+        members = [alt + wgt * (g - alt) for g in members]
     out = {"disp": gamma.astype(np.float32, copy=False), "prior": d0, "mog_half": cue_half[: 4 * k]}
+    if members:
+        out["ens_var"] = ensemble_variance([out["disp"], *members])
     if keep_cues:
         out["cues"] = cues
         out["refine_in"] = refine_in
     return out
+
+
+def _refined(cfg: Any, d0: np.ndarray, valid: np.ndarray, res: np.ndarray) -> np.ndarray:
+    """gamma = max(d0 + delta, 0) from a refinement U-Net's raw residual ``res`` [H,W]: delta = residual_scale *
+    res, bounded to +-trusted_residual (tanh) where the prior is valid and +-hole_residual elsewhere (0 =
+    unbounded); stereo_unc.models.hybrid.refined_disparity in numpy."""
+    delta = np.float32(cfg.residual_scale) * res
+    bound, hole = float(cfg.trusted_residual), float(cfg.hole_residual)
+    if bound > 0 or hole > 0:
+        b_t = np.float32(bound) * np.tanh(delta / np.float32(bound)) if bound > 0 else delta
+        b_h = np.float32(hole) * np.tanh(delta / np.float32(hole)) if hole > 0 else delta
+        delta = np.where(valid > 0.5, b_t, b_h)
+    return np.maximum(d0 + delta, np.float32(0.0))
+
+
+def ensemble_variance(disps: list[np.ndarray]) -> np.ndarray:
+    """The variance over an ensemble's disparities [H,W] (each member equally weighted, divided by their number):
+    the spread that the members' training leaves open, float32 [H,W]."""
+    st = np.stack(disps).astype(np.float64)
+    return st.var(axis=0).astype(np.float32)

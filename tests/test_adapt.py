@@ -299,9 +299,12 @@ def test_adapted_weights_run_the_lite_runtime_as_torch_does(adapted: dict, pairs
     from stereo_unc.io.images import read_pair
     from stereo_unc.lite.select import choose_runtime, open_predictor
 
+    from stereo_unc.lite.graphs import graph_names
+    from stereo_unc.weights import load_weights
+
     out = str(adapted["out"])
-    assert [p.name for p in sorted(Path(out).parent.glob("cam.*.onnx"))] == ["cam.cue.onnx", "cam.refine.onnx",
-                                                                              "cam.unc.onnx"]
+    names = graph_names(load_weights(out).model.cfg.to_dict())  # with the base's refinement ensemble, if kept
+    assert sorted(p.name for p in Path(out).parent.glob("cam.*.onnx")) == sorted(f"cam.{g}.onnx" for g in names)
     assert choose_runtime("auto", out) == "lite"
     left, right = read_pair(pairs / "left" / "p0.png", pairs / "right" / "p0.png")
     lite = open_predictor(out, "auto", threads=1)

@@ -269,7 +269,7 @@ def test_graphs_exported_from_another_weights_file_are_refused(monkeypatch):
 
     rec = get_record("default")
     spec = lite_spec(rec)
-    assert spec is not None and set(spec.graphs) == {"refine", "unc", "cue"}
+    assert spec is not None and set(spec.graphs) == {"refine", "unc", "cue", "member0", "member1"}
     other = dataclasses.replace(rec, sha256="0" * 64)
     with pytest.raises(WeightsError, match="exported from another weights file"):
         verify_graphs(other, spec)

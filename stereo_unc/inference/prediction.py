@@ -31,7 +31,10 @@ class Prediction:
     (px^2), brought within the searched range's bound by :func:`_bound_variance`; ``components``: argmax_k
     p_k (int16), relabelled sharp -> broad where the weights record fixes an order (stereo_unc.inference.components;
     legend in ``meta["components"]``); ``occlusion``: probability in [0, 1]. Maps a model cannot produce are None
-    (e.g. SGBM has no uncertainty; the hybrid models predict no occlusion).
+    (e.g. SGBM has no uncertainty; the hybrid models predict no occlusion). A model with a refinement ensemble
+    splits the same total by its members' disagreement instead (stereo_unc.mogel_maps.ensemble_split); MoG-EL's
+    own split is then in ``mogel_aleatoric`` / ``mogel_epistemic`` (guarded and bounded like the others; None for
+    other models).
     ``params``: the MoG-EL parameters (torch, CPU) when asked for with ``keep_params=True`` (torch runtime
     only). ``intervals``: level name ("68") -> half-width ``q`` (px) of the central predictive interval
     ``disparity -+ q`` when asked for with ``intervals=`` (torch runtime only; stereo_unc.inference.intervals).
@@ -46,12 +49,23 @@ class Prediction:
     meta: dict[str, Any] = field(default_factory=dict)
     params: mogel.MoGParams | None = None
     intervals: dict[str, np.ndarray] = field(default_factory=dict)
+    mogel_aleatoric: np.ndarray | None = None
+    mogel_epistemic: np.ndarray | None = None
 
     @property
     def total(self) -> np.ndarray | None:
         if self.aleatoric is None or self.epistemic is None:
             return None
         return self.aleatoric + self.epistemic
+
+
+#: the per-pixel maps of a :class:`Prediction`, in the order ``meta["outputs"]`` lists them
+MAPS = ("disparity", "aleatoric", "epistemic", "components", "occlusion", "mogel_aleatoric", "mogel_epistemic")
+
+
+def output_names(pred: Prediction) -> list[str]:
+    """The maps ``pred`` holds (``meta["outputs"]``)."""
+    return [k for k in MAPS if getattr(pred, k) is not None]
 
 
 def check_pair(left: np.ndarray, right: np.ndarray) -> None:
@@ -82,9 +96,11 @@ def _keep_in_range(pred: Prediction, md: int, doubt: bool) -> None:
         return
     excess = np.maximum(d - md, 0.0)
     pred.disparity = np.minimum(d, np.float32(md)).astype(np.float32)
-    if pred.epistemic is not None:
-        floor = ((excess + md / 8.0) ** 2).astype(np.float32)
-        pred.epistemic = np.where(flag, np.maximum(pred.epistemic, floor), pred.epistemic).astype(np.float32)
+    floor = ((excess + md / 8.0) ** 2).astype(np.float32)
+    for name in ("epistemic", "mogel_epistemic"):
+        e = getattr(pred, name)
+        if e is not None:
+            setattr(pred, name, np.where(flag, np.maximum(e, floor), e).astype(np.float32))
 
 
 def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
@@ -107,18 +123,28 @@ def _bound_variance(pred: Prediction, md: int, doubt: bool) -> None:
     if doubt or c <= 0.0:
         pred.meta["variance_bound"] = {"max_px2": None, "why": "range in doubt" if doubt else "empty range"}
         return
-    a, e = pred.aleatoric.astype(np.float64), pred.epistemic.astype(np.float64)
-    v = a + e
+    v = pred.aleatoric.astype(np.float64) + pred.epistemic
+    for names in (("aleatoric", "epistemic"), ("mogel_aleatoric", "mogel_epistemic")):
+        a0, e0 = getattr(pred, names[0]), getattr(pred, names[1])
+        if a0 is not None and e0 is not None:
+            a, e = _bounded_pair(a0, e0, c)
+            setattr(pred, names[0], a)
+            setattr(pred, names[1], e)
+    pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
+
+
+def _bounded_pair(ale: np.ndarray, epi: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """Both parts of a variance times ``c / (V + c)``, V their sum (:func:`_bound_variance`), float32."""
+    a, e = ale.astype(np.float64), epi.astype(np.float64)
     with np.errstate(invalid="ignore"):
-        f = c / (v + c)
+        f = c / (a + e + c)
         a, e = a * f, e * f
-    inf_a, inf_e = np.isposinf(pred.aleatoric), np.isposinf(pred.epistemic)
+    inf_a, inf_e = np.isposinf(ale), np.isposinf(epi)
     if inf_a.any() or inf_e.any():  # an infinite variance (alpha at 1) is the bound itself, split between the two
         both = inf_a & inf_e
         a = np.where(inf_a, np.where(both, c / 2, c), np.where(inf_e, 0.0, a))
         e = np.where(inf_e, np.where(both, c / 2, c), np.where(inf_a, 0.0, e))
-    pred.aleatoric, pred.epistemic = a.astype(np.float32), e.astype(np.float32)
-    pred.meta["variance_bound"] = {"max_px2": round(c, 3), "above_quarter_px": int((v > c / 4.0).sum())}
+    return a.astype(np.float32), e.astype(np.float32)
 
 
 def guard_range(pred: Prediction, md: int | None, meta: dict[str, Any], variances: bool = True,
@@ -155,6 +181,8 @@ def _upscale(pred: Prediction, W: int, H: int, sx: float) -> Prediction:
     out = Prediction(disparity=up(pred.disparity) * sx, meta=pred.meta)
     out.aleatoric = None if pred.aleatoric is None else up(pred.aleatoric) * sx * sx
     out.epistemic = None if pred.epistemic is None else up(pred.epistemic) * sx * sx
+    out.mogel_aleatoric = None if pred.mogel_aleatoric is None else up(pred.mogel_aleatoric) * sx * sx
+    out.mogel_epistemic = None if pred.mogel_epistemic is None else up(pred.mogel_epistemic) * sx * sx
     out.components = None if pred.components is None else up(pred.components, cv2.INTER_NEAREST)
     out.occlusion = up(pred.occlusion)
     out.valid = None if pred.valid is None else up(pred.valid.astype(np.uint8), cv2.INTER_NEAREST) > 0

@@ -42,6 +42,7 @@ from stereo_unc.inference.prediction import (  # noqa: F401  (re-exported: their
     check_pair,
     finish_prediction,
     guard_range,
+    output_names,
 )
 from stereo_unc.models import api
 from stereo_unc.models.cues import to_numpy
@@ -418,6 +419,10 @@ class Predictor:
             alpha_min = float(self.model.cfg.alpha_min)
             maps.update(self._moment_maps(lambda r0, r1: bilinear_rows(half_np, (h, w), r0, r1), h, w, core, sums,
                                           alpha_min))
+            if "ens_var" in out:  # a refinement ensemble: the total split by the members' disagreement
+                from stereo_unc.mogel_maps import ensemble_split
+
+                maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"][i].numpy()))
             if keep_params or self._levels:
                 full = F.interpolate(half, size=(h, w), mode="bilinear", align_corners=False)
                 k = self.K
@@ -521,6 +526,7 @@ class Predictor:
         pred = Prediction(disparity=maps["disparity"], occlusion=maps.get("occlusion"),
                           aleatoric=maps.get("aleatoric"), epistemic=maps.get("epistemic"),
                           components=maps.get("components"), meta=meta,
+                          mogel_aleatoric=maps.get("mogel_aleatoric"), mogel_epistemic=maps.get("mogel_epistemic"),
                           intervals={k.split(":", 1)[1]: v for k, v in maps.items() if k.startswith("halfwidth:")})
         notes = [] if "occlusion" in maps else ["this model predicts no occlusion"]
         if pred.aleatoric is not None:
@@ -535,7 +541,6 @@ class Predictor:
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t
-        pred.meta["outputs"] = [k for k in ("disparity", "aleatoric", "epistemic", "components", "occlusion")
-                                if getattr(pred, k) is not None]
+        pred.meta["outputs"] = output_names(pred)
         pred.meta["notes"] = notes
         return pred

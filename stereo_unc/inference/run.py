@@ -136,7 +136,7 @@ def predict_one(predictor: StereoPredictor, left_path: Path, right_path: Path, s
         depth = np.where(occl, np.nan, depth)
         points = point_cloud(depth, left, *cam)
     ranges = {"disparity": _range(disp)}
-    for k in ("aleatoric", "epistemic", "occlusion"):
+    for k in ("aleatoric", "epistemic", "occlusion", "mogel_aleatoric", "mogel_epistemic"):
         a = getattr(pred, k)
         if a is not None:
             ranges[k] = _range(a)
@@ -159,6 +159,8 @@ def predict_one(predictor: StereoPredictor, left_path: Path, right_path: Path, s
         "outputs": pred.meta.get("outputs", []),
         "notes": pred.meta.get("notes", []),
         "units": {"disparity": "px, left view, +inf = no value", "aleatoric": "px^2", "epistemic": "px^2",
+                  **({"mogel_aleatoric": "px^2", "mogel_epistemic": "px^2"} if pred.mogel_aleatoric is not None
+                     else {}),
                   "depth": "m", **({"halfwidth": "px: disparity -+ q is the central predictive interval"}
                                    if pred.intervals else {})},
         "value_ranges": ranges,
@@ -173,6 +175,7 @@ def predict_one(predictor: StereoPredictor, left_path: Path, right_path: Path, s
     if "summary" in pred.meta:
         rec["summary"] = pred.meta["summary"]
     outs = PairOutputs(stem=stem, disparity=disp, left=left, aleatoric=pred.aleatoric, epistemic=pred.epistemic,
+                       mogel_aleatoric=pred.mogel_aleatoric, mogel_epistemic=pred.mogel_epistemic,
                        components=pred.components, occlusion=pred.occlusion, depth=depth, points=points,
                        formats=opts.formats, sidecar=rec, max_disp=pred.meta.get("max_disp"),
                        intervals=pred.intervals)
@@ -281,7 +284,8 @@ def _all_output_names(stem: str) -> list[str]:
 
     z = np.zeros((1, 1), np.float32)
     full = PairOutputs(stem=stem, disparity=z, left=np.zeros((1, 1, 3), np.uint8), aleatoric=z, epistemic=z,
-                       components=z, occlusion=z, depth=z, points=np.zeros((0, 6), np.float32), formats=FORMATS)
+                       mogel_aleatoric=z, mogel_epistemic=z, components=z, occlusion=z, depth=z,
+                       points=np.zeros((0, 6), np.float32), formats=FORMATS)
     return [p.name for p in plan_outputs(full, Path(".")).values()] + [sidecar_path(Path("."), stem).name]
 
 

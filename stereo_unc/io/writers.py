@@ -63,6 +63,9 @@ class PairOutputs:
     epistemic: np.ndarray | None = None
     components: np.ndarray | None = None
     occlusion: np.ndarray | None = None
+    # with a refinement ensemble, MoG-EL's own split (aleatoric / epistemic are then the ensemble's split)
+    mogel_aleatoric: np.ndarray | None = None
+    mogel_epistemic: np.ndarray | None = None
     depth: np.ndarray | None = None  # metres, NaN = no value
     points: np.ndarray | None = None  # [M, 6] xyz (m) + rgb
     intervals: dict[str, np.ndarray] = field(default_factory=dict)  # level name ("68") -> half-width (px)
@@ -91,6 +94,9 @@ def plan_outputs(o: PairOutputs, out_dir: Path) -> dict[str, Path]:
     if o.epistemic is not None:
         files["epistemic_tiff"] = f"{s}_epistemic.tiff"
         files["epistemic_color"] = f"{s}_epistemic_color.png"
+    if o.mogel_aleatoric is not None and o.mogel_epistemic is not None:
+        files["mogel_aleatoric_tiff"] = f"{s}_mogel_aleatoric.tiff"
+        files["mogel_epistemic_tiff"] = f"{s}_mogel_epistemic.tiff"
     if o.components is not None:
         files["components_png"] = f"{s}_components.png"
         files["components_color"] = f"{s}_components_color.png"
@@ -149,8 +155,8 @@ def _panel(o: PairOutputs, pics: dict[str, np.ndarray]) -> np.ndarray:
     tiles = [o.left, pics["disparity_color"]]
     titles = ["left image", "disparity (px)"]
     if o.aleatoric is not None and o.epistemic is not None:
-        tiles.append(pics["epistemic_color"])
-        titles.append("epistemic uncertainty (log scale)")
+        tiles.append(_uncertainty_picture(o.aleatoric + o.epistemic, "total variance (px^2, log)"))
+        titles.append("total uncertainty (log scale)")
     if o.components is not None:
         tiles.append(pics["components_color"])
         ordered = bool((o.sidecar.get("components") or {}).get("ordered"))
@@ -201,12 +207,21 @@ def _map_jobs(o: PairOutputs, files: dict[str, Path]) -> dict[str, Callable[[], 
     if "disparity_npy" in files:
         jobs["disparity_npy"] = lambda: encode_npy(_f32(o.disparity))
     bound = BOUND_NOTE if (o.sidecar.get("variance_bound") or {}).get("max_px2") is not None else ""
+    mogel_a = "sum_k p_k beta_k / (alpha_k - 1), per pixel"
+    mogel_e = "sum_k p_k beta_k / (nu_k (alpha_k - 1)), per pixel"
+    ens = o.mogel_aleatoric is not None and o.mogel_epistemic is not None
+    if ens:
+        jobs["mogel_aleatoric_tiff"] = tiff(o.mogel_aleatoric, f"MoG-EL's own aleatoric variance: {mogel_a}{bound}",
+                                            UNITS_VAR)
+        jobs["mogel_epistemic_tiff"] = tiff(o.mogel_epistemic, f"MoG-EL's own epistemic variance: {mogel_e}{bound}",
+                                            UNITS_VAR)
     if o.aleatoric is not None:
-        jobs["aleatoric_tiff"] = tiff(o.aleatoric, "aleatoric uncertainty: sum_k p_k beta_k / (alpha_k - 1), per "
-                                      f"pixel{bound}", UNITS_VAR)
+        what = "the total variance minus the epistemic, per pixel" if ens else mogel_a
+        jobs["aleatoric_tiff"] = tiff(o.aleatoric, f"aleatoric uncertainty: {what}{bound}", UNITS_VAR)
     if o.epistemic is not None:
-        jobs["epistemic_tiff"] = tiff(o.epistemic, "epistemic uncertainty: sum_k p_k beta_k / (nu_k (alpha_k - 1)), "
-                                      f"per pixel{bound}", UNITS_VAR)
+        what = ("the variance of the refinement ensemble's disparities, at most the total, per pixel" if ens
+                else mogel_e)
+        jobs["epistemic_tiff"] = tiff(o.epistemic, f"epistemic uncertainty: {what}{bound}", UNITS_VAR)
     if o.components is not None:
         comp_map = o.components
         jobs["components_png"] = lambda: encode_png(np.clip(comp_map, 0, 255).astype(np.uint8))

@@ -20,11 +20,11 @@ from pathlib import Path
 from typing import Any
 
 from stereo_unc.errors import StereoUncError, WeightsError
-from stereo_unc.lite.graphs import GRAPHS
+from stereo_unc.lite.graphs import graph_names
 
 OPSET = 17
 #: the dummy input sizes traced (any size runs: height and width are dynamic)
-_TRACE_HW = {"refine": (64, 96), "unc": (64, 96), "cue": (65, 93)}
+_TRACE_HW = {"refine": (64, 96), "unc": (64, 96), "cue": (65, 93), "member": (64, 96)}
 
 
 def export_graphs(model: Any) -> dict[str, bytes]:
@@ -39,7 +39,7 @@ def export_graphs(model: Any) -> dict[str, bytes]:
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for name, (net, cin) in conv_stacks(model.eval()).items():
-            x = torch.zeros(1, cin, *_TRACE_HW[name])
+            x = torch.zeros(1, cin, *_TRACE_HW[name.rstrip("0123456789")])
             buf = io.BytesIO()
             torch.onnx.export(net.eval(), (x,), buf, dynamo=False, opset_version=OPSET, input_names=["x"],
                               output_names=["y"], dynamic_axes={"x": {2: "h", 3: "w"}, "y": {2: "oh", 3: "ow"}})
@@ -106,7 +106,7 @@ def lite_table(source_sha256: str, files: dict[str, tuple[str, str, int]], confi
              "# the torch-free runtime (stereo_unc.lite, predict --runtime lite): the conv stacks as ONNX graphs for",
              "# cv2.dnn, written by python -m stereo_unc.lite.export from the file whose sha256 is source_sha256",
              f'source_sha256 = "{source_sha256}"', f"opset = {OPSET}"]
-    for name in GRAPHS:
+    for name in graph_names(config):
         f, sha, size = files[name]
         lines.append(f'{name} = {{ file = "{f}", sha256 = "{sha}", size_bytes = {size} }}')
     lines += ["", "[lite.config]"]

@@ -24,11 +24,21 @@ from typing import Any
 
 import numpy as np
 
+from stereo_unc.cue_hybrid import member_names
 from stereo_unc.errors import WeightsError
 from stereo_unc.weights import WeightsNotInstalledError, WeightsRecord, _cached_hash, weights_dirs
 
 #: the conv stacks of the default model, in the order the forward runs them (stereo_unc.lite.export)
 GRAPHS = ("refine", "unc", "cue")
+
+
+def graph_names(config: dict[str, Any]) -> tuple[str, ...]:
+    """The graphs a model of this HybridConfig has: :data:`GRAPHS`, then its refinement ensemble members'
+    (stereo_unc.cue_hybrid.member_names)."""
+    n = config.get("members", 0)
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise WeightsError(f"members must be a non-negative integer, got {n!r}")
+    return GRAPHS + member_names(n)
 EXPORT_HINT = "python -m stereo_unc.lite.export"
 
 
@@ -72,7 +82,7 @@ def lite_spec(record: WeightsRecord) -> LiteSpec | None:
     if not isinstance(cfg, dict) or not cfg:
         raise WeightsError(f"{where} lacks its [lite.config] table (the model config at export)")
     graphs: dict[str, GraphFile] = {}
-    for name in GRAPHS:
+    for name in graph_names(cfg):
         g = d.get(name)
         if not isinstance(g, dict):
             raise WeightsError(f"{where} lacks the graph {name!r} (a table with file and sha256)")

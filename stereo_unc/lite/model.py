@@ -11,14 +11,14 @@ from typing import Any
 
 import numpy as np
 
-from stereo_unc.cue_hybrid import check_supported
+from stereo_unc.cue_hybrid import check_supported, member_names
 from stereo_unc.cue_hybrid import forward as cue_forward
 from stereo_unc.lite.graphs import Graph
 
 
 class LiteHybrid:
-    """The model: ``cfg`` (the HybridConfig fields as attributes) and the three graphs (stereo_unc.lite.graphs),
-    which are its :class:`stereo_unc.cue_hybrid.ConvStacks`."""
+    """The model: ``cfg`` (the HybridConfig fields as attributes) and the three graphs (stereo_unc.lite.graphs), with
+    its refinement ensemble members' graphs, which are its :class:`stereo_unc.cue_hybrid.ConvStacks`."""
 
     def __init__(self, config: dict[str, Any], paths: dict[str, Path]) -> None:
         check_supported(config)
@@ -26,6 +26,11 @@ class LiteHybrid:
         self.refine = Graph(paths["refine"])
         self.unc = Graph(paths["unc"])
         self.cue = Graph(paths["cue"])
+        self.members = [Graph(paths[name]) for name in member_names(int(getattr(self.cfg, "members", 0)))]
+
+    def member(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Refinement ensemble member ``i``'s graph (stereo_unc.cue_hybrid.ConvStacks.member)."""
+        return self.members[i](x)
 
     @property
     def K(self) -> int:  # noqa: N802 - the paper's symbol

@@ -22,11 +22,11 @@ from stereo_unc.classical.resample import bilinear_rows
 from stereo_unc.classical.sgbm import model_prior, right_disparity
 from stereo_unc.errors import OptionError, WeightsError
 from stereo_unc.inference.pipeline import is_calibrated, pipeline_for, pipeline_record
-from stereo_unc.inference.prediction import Prediction, _summary, check_pair, finish_prediction
+from stereo_unc.inference.prediction import Prediction, _summary, check_pair, finish_prediction, output_names
 from stereo_unc.inference.tiling import maps_maybe_banded
 from stereo_unc.lite.graphs import lite_spec, verify_graphs
 from stereo_unc.lite.model import LiteHybrid
-from stereo_unc.mogel_maps import image_scale, image_texture, moment_maps
+from stereo_unc.mogel_maps import ensemble_split, image_scale, image_texture, moment_maps
 
 
 class LitePredictor:
@@ -164,13 +164,14 @@ class LitePredictor:
         timings["network"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = Prediction(disparity=maps["disparity"], aleatoric=maps["aleatoric"], epistemic=maps["epistemic"],
-                          components=maps["components"], meta=meta)
+                          components=maps["components"], meta=meta, mogel_aleatoric=maps.get("mogel_aleatoric"),
+                          mogel_epistemic=maps.get("mogel_epistemic"))
         pred.meta["summary"] = _summary(band_sums)
         if self.calibration_texture_power != 0.0:
             pred.meta["calibration_image"] = {"texture": round(float(self._texture or 0.0), 4),
                                               "scale": round(self._image_scale(), 6)}
         timings["moments"] = time.perf_counter() - t
-        pred.meta["outputs"] = ["disparity", "aleatoric", "epistemic", "components"]
+        pred.meta["outputs"] = output_names(pred)
         pred.meta["notes"] = ["this model predicts no occlusion"]
         return pred
 
@@ -185,4 +186,6 @@ class LitePredictor:
         maps.update(moment_maps(lambda r0, r1: bilinear_rows(half, (h, w), r0, r1), h, w, self.K, core, sums,
                                 self._image_scale(), self.calibration_power, float(self.model.cfg.alpha_min),
                                 self.calibration_tail))
+        if "ens_var" in out:  # a refinement ensemble: the total split by the members' disagreement
+            maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"]))
         return maps

@@ -114,6 +114,12 @@ class HybridConfig:
     # as given (no gain, no padding, its own range pass) devkit-filled (the ``prior_alt`` input; computed here
     # when not given), so that where the head falls back it gives exactly what ``--weights sgbm`` gives.
     cue_alt: str = "kept"
+    # Refinement ensemble (cue-head hybrids): this many more refinement U-Nets of ``refine``'s shape, fine-tuned
+    # from it on bootstraps of real pairs (stereo_unc.training.ensemble). The inference forward runs each on the
+    # same inputs and blends it as the cue head blends gamma; the variance of these disparities and the model's
+    # own is the epistemic variance the predictor reports (stereo_unc.mogel_maps.ensemble_split). The disparity
+    # is the model's own; the differentiable forward (training, FGSM) does not run the members.
+    members: int = 0
     # Floor of the evidential alpha (stereo_unc.mogel.alpha_floor_raw). 1 is the paper's activation; models
     # trained with it can put alpha at 1 + EPS on nearly every pixel, so their variances are ~1e6 times the
     # squared Student-t scale.
@@ -306,6 +312,10 @@ class HybridStereo(nn.Module):
             raise ValueError("cue_blend is an output of the cue head: it needs cue_head")
         self.cue = (CueHead(N_BASE_CUES + ncost + 1, cfg.K, cfg.cue_width, blend=cfg.cue_blend)
                     if cfg.cue_head else None)
+        if cfg.members and not cfg.cue_head:
+            raise ValueError("members needs cue_head (the inference forward that runs them is the cue hybrid's)")
+        self.members = (nn.ModuleList([RefineUNet(cfg, mog=not cfg.unc_branch) for _ in range(cfg.members)])
+                        if cfg.members else None)
         self.head = (FullResHead(self.refine.in_channels + self.refine.full_channels + ncost + 1, cfg.K)
                      if cfg.head_full else None)
         self.register_buffer("offsets", torch.arange(-cfg.radius, cfg.radius + 1, dtype=torch.float32), False)

@@ -8,6 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from stereo_unc.cue_hybrid import member_names
+
 
 class Refine(nn.Module):
     """RefineUNet(x)[0]: the residual [N,1,H,W] (H, W multiples of 2^levels)."""
@@ -18,6 +20,10 @@ class Refine(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.u(x)[0]
+
+
+class Member(Refine):
+    """A refinement ensemble member's residual [N,1,H,W] (HybridConfig.members): a Refine of ``model.members[i]``."""
 
 
 class Unc(nn.Module):
@@ -43,7 +49,8 @@ class Cue(nn.Module):
 
 
 #: wrapper class -> (the model's attribute it wraps, the wrapper's own attribute for it)
-WRAPPERS = {"Refine": ("refine", "u"), "Unc": ("unc", "u"), "Cue": ("cue", "c")}
+#: (every member's wrapper is a Member: their paths are summed under ``members``)
+WRAPPERS = {"Refine": ("refine", "u"), "Unc": ("unc", "u"), "Cue": ("cue", "c"), "Member": ("members", "u")}
 
 
 def model_path(path: str) -> str:
@@ -59,10 +66,15 @@ def model_path(path: str) -> str:
 
 
 def conv_stacks(model: nn.Module) -> dict[str, tuple[nn.Module, int]]:
-    """``refine`` / ``unc`` / ``cue`` of a cue-head HybridStereo: (module, input channels)."""
-    return {"refine": (Refine(model.refine), model.refine.in_channels),
-            "unc": (Unc(model.unc), model.unc.in_channels),
-            "cue": (Cue(model.cue), model.cue.l1[0].in_channels)}
+    """``refine`` / ``unc`` / ``cue`` of a cue-head HybridStereo, then its refinement ensemble members
+    (stereo_unc.cue_hybrid.member_names): (module, input channels)."""
+    out: dict[str, tuple[nn.Module, int]] = {"refine": (Refine(model.refine), model.refine.in_channels),
+                                             "unc": (Unc(model.unc), model.unc.in_channels),
+                                             "cue": (Cue(model.cue), model.cue.l1[0].in_channels)}
+    members = getattr(model, "members", None) or []
+    for name, m in zip(member_names(len(members)), members, strict=True):
+        out[name] = (Member(m), m.in_channels)
+    return out
 
 
 class TorchStacks:
@@ -87,3 +99,6 @@ class TorchStacks:
 
     def cue(self, cues: np.ndarray) -> np.ndarray:
         return self._run("cue", cues)
+
+    def member(self, i: int, x: np.ndarray) -> np.ndarray:
+        return self._run(member_names(i + 1)[i], x)

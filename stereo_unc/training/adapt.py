@@ -173,10 +173,13 @@ def uses_gt(samples: Sequence[Any], gt: str = "auto") -> bool:
 
 def existing_outputs(out: Path) -> list[Path]:
     """The files :func:`adapt` writes for ``out`` that exist already: the weights, their record and their lite
-    graphs (stereo_unc.lite.export.write_graphs names them)."""
+    graphs (stereo_unc.lite.export.write_graphs names them; with a refinement ensemble also its members')."""
+    import glob
+
     from stereo_unc.lite.graphs import GRAPHS
 
-    files = [out, record_path(out), *(out.with_name(f"{out.stem}.{g}.onnx") for g in GRAPHS)]
+    files = [out, record_path(out), *(out.with_name(f"{out.stem}.{g}.onnx") for g in GRAPHS),
+             *sorted(out.parent.glob(f"{glob.escape(out.stem)}.member*.onnx"))]  # a refinement ensemble's graphs
     return [p for p in files if p.exists()]
 
 
@@ -215,11 +218,12 @@ def base_model(spec: str) -> tuple[Any, Any]:
 
 def unblended(model: Any) -> Any:
     """A copy of ``model`` whose cue head's blend is not applied, so a prediction's disparity is the refinement's
-    gamma (what the head's cache needs, stereo_unc.training.cue_fit.cache_scene)."""
+    gamma (what the head's cache needs, stereo_unc.training.cue_fit.cache_scene), without a refinement ensemble."""
     import copy
 
     m = copy.deepcopy(model)
-    m.cfg = replace(m.cfg, cue_blend=False)
+    m.cfg = replace(m.cfg, cue_blend=False, members=0)  # the cache needs gamma, not the ensemble's split
+    m.members = None
     return m.eval()
 
 
@@ -395,16 +399,19 @@ def calibrate(head: Any, scenes: Sequence[Any], k: int, alpha_min: float, seed: 
 
 
 def export(model: Any, head: Any, cal: Any, out: Path, meta: dict[str, Any],
-           pipeline: dict[str, Any] | None = None) -> str:
+           pipeline: dict[str, Any] | None = None, drop_members: bool = False) -> str:
     """The base model with ``head`` as its cue head and the calibration ``cal``, saved to ``out`` (with the base
-    record's ``pipeline`` table, so it runs the same steps around the network); returns the sha256."""
+    record's ``pipeline`` table, so it runs the same steps around the network); returns the sha256.
+    ``drop_members``: without the base's refinement ensemble (its members were fitted from the base refinement,
+    not from a fine-tuned one), so the adapted model reports MoG-EL's own split."""
     from stereo_unc.io.checkpoint import FORMAT, save_atomic
     from stereo_unc.weights import _build_from_ours, sha256_file
 
-    state = {n: v.clone() for n, v in model.state_dict().items()}
+    state = {n: v.clone() for n, v in model.state_dict().items() if not (drop_members and n.startswith("members."))}
     for n, v in head.state_dict().items():
         state["cue." + n] = v.clone()
-    cfg = {**model.cfg.to_dict(), "calibration_scale": float(cal.scale), "calibration_power": float(cal.power),
+    cfg = {**model.cfg.to_dict(), **({"members": 0} if drop_members else {}),
+           "calibration_scale": float(cal.scale), "calibration_power": float(cal.power),
            "calibration_tail": float(cal.tail),
            "calibration_texture_power": float(getattr(cal, "texture_power", 0.0))}
     obj = {"format": FORMAT, "model_name": "hybrid-sgbm", "model_config": cfg, "state_dict": state, "step": None,
@@ -561,7 +568,8 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
                                                                              ("steps", "best_step", "best_selection",
                                                                               "fit_minutes")}},
                       "refine": refine_info}}
-    digest = export(model, head, cal, cand, meta, getattr(lw, "pipeline", None))
+    digest = export(model, head, cal, cand, meta, getattr(lw, "pipeline", None),
+                    drop_members=bool(refined and refined["best_step"] > 0))
     held = [samples[i] for i in sp.held]
     if use_gt:
         rep_base = score_pairs(Predictor(cfg.base, threads=cfg.threads), held, key, progress, "base")

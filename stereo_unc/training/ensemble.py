@@ -1,0 +1,181 @@
+"""Fit the refinement ensemble of a cue-head hybrid (stereo_unc.models.hybrid.HybridConfig.members): the members
+whose disagreement is the epistemic variance (stereo_unc.mogel_maps.ensemble_split).
+
+    python -m stereo_unc.training.ensemble --root REAL_DEV --work DIR --out W.pt [--base default] [--members 2]
+        [--steps 300] [--corrupt noise:1,noise:2,noise:3] [--threads N]
+
+1. Cache (resumable, ``DIR/cache``): every real-dev *training* scene (stereo_unc.training.realdev.split) and its
+   ``--corrupt`` copies (stereo_unc.classical.corrupt: ``noise:S`` is the reference camera's Poisson-Gaussian
+   sensor noise at severity S) through the base model, keeping the refinement U-Net's input maps, the SGBM prior
+   and the GT (stereo_unc.training.cue_fit.cache_scene with ``refine_inputs``; KITTI at 192 px, as the benchmarks
+   score it).
+2. Fit each member i (seed i + 1): a copy of the base refinement, fine-tuned for ``--steps`` Adam steps on a
+   bootstrap of the cached scenes (as many draws with replacement as there are scenes), with the loss of
+   stereo_unc.training.adapt_refine (smooth-L1 of gamma to the GT on 192x384 crops). No selection: a member is
+   its last step. Resumable per member (``DIR/member{i}.ckpt``).
+3. Write ``W.pt``: the base weights with the members (``members.{i}.*``) and ``members = N`` in its config; the
+   base's own networks, calibration and outputs other than the split are unchanged.
+
+Sensor noise is in the members' data on purpose: what they were trained on they agree on, so noise stays in the
+aleatoric part; content and conditions they did not see (other image sizes, no colour, another camera) make them
+disagree. The bootstrap and the seeds make the members differ where the data leaves the answer open.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+#: the corruptions of the training scenes that the members also see (stereo_unc.classical.corrupt)
+CORRUPT = ("noise:1", "noise:2", "noise:3")
+
+
+@dataclass(frozen=True)
+class MemberConfig:
+    """How each member is fine-tuned (crops and loss as stereo_unc.training.adapt_refine.RefineConfig)."""
+
+    steps: int = 300
+    lr: float = 1e-4
+    batch: int = 4
+    crop_h: int = 192
+    crop_w: int = 384
+
+
+def cache_scenes(root: str | Path, out_dir: str | Path, base: str = "default", corruptions: Sequence[str] = CORRUPT,
+                 log: Callable[[str], None] = print) -> list[Path]:
+    """Step 1 of the module docstring: one npz per training scene and corrupted copy under ``out_dir`` (existing
+    files are kept); returns their paths."""
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training.adapt import base_model, unblended
+    from stereo_unc.training.cue_fit import cache_range, cache_scene, save_cached
+    from stereo_unc.training.realdev import copy_of, split
+    from stereo_unc.weights import LoadedWeights
+
+    lw, model = base_model(base)
+    pr = Predictor(loaded=LoadedWeights(unblended(model), "ensemble-cache", lw.sha256, lw.name))
+    paths = []
+    for corr in (None, *corruptions):
+        for sc in split(root)["train"]:
+            tag = "" if corr is None else "@" + corr.replace(":", "-")
+            path = Path(out_dir) / f"{sc.kind}-{sc.name}{tag}.npz"
+            paths.append(path)
+            if path.is_file():
+                continue
+            t = time.perf_counter()
+            left, right, gt = copy_of(sc, corr)
+            c = cache_scene(pr, left, right, gt, cache_range(sc.kind, corr), sc.kind, sc.name + tag,
+                            refine_inputs=True)
+            c.meta["corrupt"] = corr
+            save_cached(c, path)
+            log(f"cached {path.name} in {time.perf_counter() - t:.1f} s")
+    return paths
+
+
+def load_scenes(paths: Sequence[Path]) -> list[Any]:
+    """The cached scenes with only what the refinement trains on (the cue maps dropped)."""
+    from stereo_unc.training.cue_fit import load_cached
+
+    out = []
+    for p in paths:
+        s = load_cached(p)
+        s.cues = np.zeros((0,), np.float16)
+        out.append(s)
+    return out
+
+
+def fit_member(model: Any, scenes: Sequence[Any], seed: int, cfg: MemberConfig, ckpt: Path,
+               log: Callable[[str], None] | None = None) -> dict[str, torch.Tensor]:
+    """Step 2 of the module docstring for one member: the fine-tuned copy of ``model.refine``'s state."""
+    from stereo_unc.training.adapt_refine import RefineConfig, crop_batch, crop_loss
+    from stereo_unc.training.resumable import run_fit
+
+    m = copy.deepcopy(model).train()
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    boot = [scenes[int(i)] for i in rng.integers(0, len(scenes), len(scenes))]
+    rc = RefineConfig(lr=cfg.lr, batch=cfg.batch, crop_h=cfg.crop_h, crop_w=cfg.crop_w, seed=seed)
+    opt = torch.optim.Adam(m.refine.parameters(), lr=cfg.lr)
+
+    def loss(step: int) -> torch.Tensor:
+        return crop_loss(m, *crop_batch(boot, rng, rc))
+
+    plan = f"member seed {seed} {cfg} {len(scenes)} scenes"
+    run_fit(m.refine, opt, rng, loss, None, max_steps=cfg.steps, budget_s=float("inf"), select_every=cfg.steps,
+            ckpt=ckpt, plan=plan, phase=f"member {seed}", log=log)
+    return {n: v.detach().clone() for n, v in m.refine.state_dict().items()}
+
+
+def write_ensemble(base: str, members: Sequence[dict[str, torch.Tensor]], out: Path, meta: dict[str, Any]) -> str:
+    """Step 3 of the module docstring; returns the sha256 of ``out`` (which must load strictly)."""
+    from stereo_unc.io.checkpoint import load_safely, save_atomic
+    from stereo_unc.weights import _build_from_ours, get_record, sha256_file
+
+    rec = get_record(base)
+    if rec.installed_path is None:
+        raise FileNotFoundError(f"weights {base!r} are not installed")
+    obj = load_safely(rec.installed_path)
+    state = {n: v for n, v in obj["state_dict"].items() if not n.startswith("members.")}
+    for i, sd in enumerate(members):
+        state.update({f"members.{i}.{n}": v.contiguous() for n, v in sd.items()})
+    obj = {**obj, "state_dict": state, "model_config": {**obj["model_config"], "members": len(members)},
+           "meta": {**dict(obj.get("meta") or {}), "ensemble": meta}}
+    _build_from_ours(obj, str(out))  # must load strictly
+    save_atomic(obj, out)
+    return sha256_file(out)
+
+
+def build(root: str | Path, work: str | Path, out: str | Path, base: str = "default", n_members: int = 2,
+          cfg: MemberConfig = MemberConfig(), corruptions: Sequence[str] = CORRUPT,
+          log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Steps 1-3 of the module docstring; returns what the weights record's ``[training]`` entry needs."""
+    from stereo_unc.training.adapt import base_model
+
+    work = Path(work)
+    t0 = time.time()
+    paths = cache_scenes(root, work / "cache", base, corruptions, log)
+    scenes = load_scenes(paths)
+    _, model = base_model(base)
+    members = []
+    for i in range(n_members):
+        t = time.time()
+        members.append(fit_member(model, scenes, i + 1, cfg, work / f"member{i}.ckpt", log))
+        log(f"member {i} fitted in {(time.time() - t) / 60:.1f} min")
+    names = sorted({s.name.partition("@")[0] for s in scenes})
+    meta = {"members": n_members, "seeds": list(range(1, n_members + 1)), "steps": cfg.steps, "lr": cfg.lr,
+            "batch": cfg.batch, "crop": [cfg.crop_h, cfg.crop_w], "corruptions": list(corruptions),
+            "scenes": names, "cached_scenes": len(scenes)}
+    sha = write_ensemble(base, members, Path(out), meta)
+    log(f"wrote {out} (sha256 {sha}) in {(time.time() - t0) / 60:.1f} min")
+    return {**meta, "sha256": sha}
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m stereo_unc.training.ensemble", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root", required=True, help="the real-dev data root (its training split is used)")
+    ap.add_argument("--work", required=True, help="folder for the cache and the members' checkpoints")
+    ap.add_argument("--out", required=True, help="the weights file to write")
+    ap.add_argument("--base", default="default")
+    ap.add_argument("--members", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=MemberConfig.steps)
+    ap.add_argument("--lr", type=float, default=MemberConfig.lr)
+    ap.add_argument("--corrupt", default=",".join(CORRUPT), help="corrupted copies of the training scenes")
+    ap.add_argument("--threads", type=int, default=None)
+    a = ap.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    res = build(a.root, a.work, a.out, a.base, a.members, MemberConfig(steps=a.steps, lr=a.lr),
+                [c for c in a.corrupt.split(",") if c])
+    print(res)
+
+
+if __name__ == "__main__":
+    main()
