@@ -9,7 +9,8 @@ tests/test_cues.py checks the two agree.
 
 The configuration :func:`check_supported` accepts: an SGBM prior, the uncertainty U-Net (``unc_branch``), the cue
 head, with or without its blend (``cue_blend``) towards SGBM's kept matches (``cue_alt = "kept"``), optional fill /
-border features and residual bounds.
+border features and residual bounds, and a refinement ensemble (``members``): more refinement U-Nets run on the
+same input and blended with the same weight, whose spread (:func:`ensemble_variance`) is returned as ``ens_var``.
 """
 
 from __future__ import annotations
@@ -89,7 +90,8 @@ def forward(cfg: Any, stacks: ConvStacks, left: np.ndarray, right: np.ndarray, d
     disparity gamma, with ``cue_blend`` the cue head's blend of it with the kept prior, [H,W]), ``prior`` (d0
     clamped at 0) and ``mog_half`` (raw MoG-EL parameters [4K,ceil(H/2),ceil(W/2)], alpha floor not applied);
     with ``keep_cues`` also ``cues``, the cue head's input maps [C,H,W], and ``refine_in``, the refinement U-Net's
-    input maps [C',H,W] before padding (what stereo_unc.training.adapt_refine fine-tunes the refinement on)."""
+    input maps [C',H,W] before padding (what stereo_unc.training.adapt_refine fine-tunes the refinement on); with
+    ``cfg.members`` also ``ens_var``, the variance of ``disp`` and the members' disparities [H,W]."""
     h, w = d0.shape
     d0 = np.maximum(d0, np.float32(0.0))
     r = int(cfg.radius)

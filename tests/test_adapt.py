@@ -297,9 +297,8 @@ def test_adapted_weights_run_the_lite_runtime_as_torch_does(adapted: dict, pairs
     ``--runtime auto`` takes lite, and lite gives torch's answer."""
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.io.images import read_pair
-    from stereo_unc.lite.select import choose_runtime, open_predictor
-
     from stereo_unc.lite.graphs import graph_names
+    from stereo_unc.lite.select import choose_runtime, open_predictor
     from stereo_unc.weights import load_weights
 
     out = str(adapted["out"])

@@ -118,6 +118,10 @@ def test_adapt_runs_the_refinement_stage_and_exports_what_it_chose(tmp_path: Pat
     _, base = A.base_model("default")
     same = all(torch.equal(state["refine." + n], v) for n, v in base.refine.state_dict().items())
     assert same == (ref["best_step"] == 0)
+    # the base's refinement ensemble stays only with the base's refinement (its members were fitted from it)
+    members = load_safely(cand)["model_config"].get("members", 0)
+    assert members == (base.cfg.members if same else 0)
+    assert any(n.startswith("members.") for n in state) == bool(members)
     assert res.report["fit"]["steps"] >= 1
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(A, "MIN_FIT_SECONDS", 1.0)

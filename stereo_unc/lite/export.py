@@ -1,7 +1,8 @@
 """``python -m stereo_unc.lite.export [--weights NAME]``: the lite runtime's ONNX graphs from a record's .pt.
 
 Exports the three conv stacks of a cue-head HybridStereo (the refinement U-Net's residual, the uncertainty U-Net's
-1/2-resolution MoG-EL output, the cue head's 1/2-resolution output ``CueHead.half``, its 2x2 pooling included) with
+1/2-resolution MoG-EL output, the cue head's 1/2-resolution output ``CueHead.half``, its 2x2 pooling included), and
+the refinement ensemble's members (``NAME.member0.onnx``, ...; HybridConfig.members) with
 ``torch.onnx.export(dynamo=False, opset_version=17)`` and dynamic height / width, writes them next to the record's
 .pt (``NAME.refine.onnx``, ...; their weights are read from the .pt itself, :func:`externalize`) and writes the
 record's ``[lite]`` table (files, sha256, sizes, the .pt's sha256 and

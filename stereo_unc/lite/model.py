@@ -26,11 +26,15 @@ class LiteHybrid:
         self.refine = Graph(paths["refine"])
         self.unc = Graph(paths["unc"])
         self.cue = Graph(paths["cue"])
-        self.members = [Graph(paths[name]) for name in member_names(int(getattr(self.cfg, "members", 0)))]
+        self.member_paths = [paths[name] for name in member_names(int(getattr(self.cfg, "members", 0)))]
+        for path in self.member_paths:  # readable: a broken file fails here, not at the first pair
+            Graph(path)
 
     def member(self, i: int, x: np.ndarray) -> np.ndarray:
-        """Refinement ensemble member ``i``'s graph (stereo_unc.cue_hybrid.ConvStacks.member)."""
-        return self.members[i](x)
+        """Refinement ensemble member ``i``'s graph (stereo_unc.cue_hybrid.ConvStacks.member), read for this call
+        (about 10 ms) and released after it: OpenCV keeps a graph's layer outputs while it exists, so holding
+        every member would add a refinement's activations per member to the peak memory."""
+        return Graph(self.member_paths[i])(x)
 
     @property
     def K(self) -> int:  # noqa: N802 - the paper's symbol
