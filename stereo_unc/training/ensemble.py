@@ -118,10 +118,10 @@ def write_ensemble(base: str, members: Sequence[dict[str, torch.Tensor]], out: P
     from stereo_unc.io.checkpoint import load_safely, save_atomic
     from stereo_unc.weights import _build_from_ours, get_record, sha256_file
 
-    rec = get_record(base)
-    if rec.installed_path is None:
+    path = Path(base) if Path(base).is_file() else get_record(base).installed_path
+    if path is None:
         raise FileNotFoundError(f"weights {base!r} are not installed")
-    obj = load_safely(rec.installed_path)
+    obj = load_safely(path)  # a base with members already: they are replaced
     state = {n: v for n, v in obj["state_dict"].items() if not n.startswith("members.")}
     for i, sd in enumerate(members):
         state.update({f"members.{i}.{n}": v.contiguous() for n, v in sd.items()})
