@@ -27,8 +27,6 @@ class LiteHybrid:
         self.unc = Graph(paths["unc"])
         self.cue = Graph(paths["cue"])
         self.member_paths = [paths[name] for name in member_names(int(getattr(self.cfg, "members", 0)))]
-        for path in self.member_paths:  # readable: a broken file fails here, not at the first pair
-            Graph(path)
 
     def member(self, i: int, x: np.ndarray) -> np.ndarray:
         """Refinement ensemble member ``i``'s graph (stereo_unc.cue_hybrid.ConvStacks.member), read for this call

@@ -344,7 +344,7 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     and their corrupted copies, no validation scene - the out-of-fold part of a cache whose ``source`` was trained
     with ``data.holdout_fold = k``."""
     from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training.realdev import copy_of, split, split_fold
+    from stereo_unc.training.realdev import split, split_fold
     from stereo_unc.weights import LoadedWeights
 
     if threads:
@@ -358,21 +358,38 @@ def build_cache(root: str | Path, out_dir: str | Path, source: str = SOURCE,
     jobs += [("train", s, c) for c in corruptions for s in parts["train"]]
     paths = []
     for sub, sc, corr in jobs:
-        tag = "" if corr is None else "@" + corr.replace(":", "-")
-        path = Path(out_dir) / sub / f"{sc.kind}-{sc.name}{tag}.npz"
+        path = cached_copy_path(Path(out_dir) / sub, sc, corr)
         paths.append(path)
-        if path.is_file():
-            continue
-        t = time.perf_counter()
-        left, right, gt = copy_of(sc, corr)
-        md = cache_range(sc.kind, corr)
-        c = cache_scene(pr, left, right, gt, md, sc.kind, sc.name + tag)
-        c.meta["corrupt"] = corr
-        if fold >= 0:
-            c.meta["fold"] = [fold, folds]
-        save_cached(c, path)
-        log(f"cached {path} in {time.perf_counter() - t:.1f} s")
+        cache_copy(pr, sc, corr, path, log, meta={"fold": [fold, folds]} if fold >= 0 else None)
     return paths
+
+
+def cached_copy_path(folder: Path, scene: Any, corr: str | None) -> Path:
+    """Where a real-dev scene, or its ``corr`` copy, is cached: ``folder/KIND-NAME[@SPEC].npz``."""
+    return folder / f"{scene.kind}-{scene.name}{_copy_tag(corr)}.npz"
+
+
+def _copy_tag(corr: str | None) -> str:
+    """A cached copy's name suffix: ``@dark-3`` for ``dark:3``, none for the scene as given."""
+    return "" if corr is None else "@" + corr.replace(":", "-")
+
+
+def cache_copy(predictor: Any, scene: Any, corr: str | None, path: Path, log: Callable[[str], None] = print,
+               refine_inputs: bool = False, meta: dict[str, Any] | None = None) -> None:
+    """Cache a real-dev scene (as given, or its ``corr`` copy, stereo_unc.training.realdev.copy_of) at the range
+    the benchmarks score it at (:func:`cache_range`) to ``path`` with :func:`cache_scene`, unless ``path`` exists
+    (resumable); ``meta``: more entries for the cached scene's meta."""
+    from stereo_unc.training.realdev import copy_of
+
+    if path.is_file():
+        return
+    t = time.perf_counter()
+    left, right, gt = copy_of(scene, corr)
+    c = cache_scene(predictor, left, right, gt, cache_range(scene.kind, corr), scene.kind,
+                    scene.name + _copy_tag(corr), refine_inputs=refine_inputs)
+    c.meta.update({"corrupt": corr, **(meta or {})})
+    save_cached(c, path)
+    log(f"cached {path} in {time.perf_counter() - t:.1f} s")
 
 
 def _cached_pair(s: CachedScene, root: str | Path) -> tuple[np.ndarray, np.ndarray]:

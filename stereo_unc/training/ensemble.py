@@ -55,8 +55,8 @@ def cache_scenes(root: str | Path, out_dir: str | Path, base: str = "default", c
     files are kept); returns their paths."""
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training.adapt import base_model, unblended
-    from stereo_unc.training.cue_fit import cache_range, cache_scene, save_cached
-    from stereo_unc.training.realdev import copy_of, split
+    from stereo_unc.training.cue_fit import cache_copy, cached_copy_path
+    from stereo_unc.training.realdev import split
     from stereo_unc.weights import LoadedWeights
 
     lw, model = base_model(base)
@@ -64,18 +64,8 @@ def cache_scenes(root: str | Path, out_dir: str | Path, base: str = "default", c
     paths = []
     for corr in (None, *corruptions):
         for sc in split(root)["train"]:
-            tag = "" if corr is None else "@" + corr.replace(":", "-")
-            path = Path(out_dir) / f"{sc.kind}-{sc.name}{tag}.npz"
-            paths.append(path)
-            if path.is_file():
-                continue
-            t = time.perf_counter()
-            left, right, gt = copy_of(sc, corr)
-            c = cache_scene(pr, left, right, gt, cache_range(sc.kind, corr), sc.kind, sc.name + tag,
-                            refine_inputs=True)
-            c.meta["corrupt"] = corr
-            save_cached(c, path)
-            log(f"cached {path.name} in {time.perf_counter() - t:.1f} s")
+            paths.append(cached_copy_path(Path(out_dir), sc, corr))
+            cache_copy(pr, sc, corr, paths[-1], log, refine_inputs=True)
     return paths
 
 
