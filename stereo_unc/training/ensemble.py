@@ -2,7 +2,7 @@
 whose disagreement is the epistemic variance (stereo_unc.mogel_maps.ensemble_split).
 
     python -m stereo_unc.training.ensemble --root REAL_DEV --work DIR --out W.pt [--base default] [--members 2]
-        [--steps 300] [--corrupt noise:1,noise:2,noise:3] [--threads N]
+        [--steps 300] [--corrupt noise:1,noise:2,noise:3] [--threads N] [--overwrite]
 
 1. Cache (resumable, ``DIR/cache``): every real-dev *training* scene (stereo_unc.training.realdev.split) and its
    ``--corrupt`` copies (stereo_unc.classical.corrupt: ``noise:S`` is the reference camera's Poisson-Gaussian
@@ -159,7 +159,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--lr", type=float, default=MemberConfig.lr)
     ap.add_argument("--corrupt", default=",".join(CORRUPT), help="corrupted copies of the training scenes")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     a = ap.parse_args(argv)
+    if Path(a.out).exists() and not a.overwrite:
+        raise SystemExit(f"error: {a.out} exists (use --overwrite to replace it)")
+    if not Path(a.root).is_dir():
+        raise SystemExit(f"error: --root {a.root} is not a directory")
     if a.threads:
         torch.set_num_threads(a.threads)
     res = build(a.root, a.work, a.out, a.base, a.members, MemberConfig(steps=a.steps, lr=a.lr),
