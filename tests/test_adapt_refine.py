@@ -51,7 +51,7 @@ def test_fit_lowers_the_training_error_and_resumes(cached: tuple, tmp_path: Path
     model, scenes = cached
     m = _copy(model)
     before = R.pooled_errors(m, scenes)["epe"]
-    cfg = R.RefineConfig(lr=1e-3, batch=2, crop_h=48, crop_w=96, select_every=5, max_steps=10)
+    cfg = R.RefineConfig(lr=1e-3, batch=2, crop_h=48, crop_w=96, select_every=5, max_steps=10, ema=0.0)
     ck = tmp_path / "refine.pt"
     logs: list[str] = []
     run = R.fit_refine(m, scenes, scenes, cfg, ck, "plan", 120.0, log=logs.append)
@@ -59,7 +59,7 @@ def test_fit_lowers_the_training_error_and_resumes(cached: tuple, tmp_path: Path
     after = R.pooled_errors(m, scenes)["epe"]
     assert run.best_step > 0 and after < before  # selected on the pairs it is fitted on: must improve
     m2 = _copy(model)
-    cfg2 = R.RefineConfig(lr=1e-3, batch=2, crop_h=48, crop_w=96, select_every=5, max_steps=15)
+    cfg2 = R.RefineConfig(lr=1e-3, batch=2, crop_h=48, crop_w=96, select_every=5, max_steps=15, ema=0.0)
     run2 = R.fit_refine(m2, scenes, scenes, cfg2, ck, "plan", 120.0, log=logs.append)
     assert run2.steps == 15 and any("resumed the refine at step 10" in x for x in logs)
 

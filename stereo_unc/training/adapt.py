@@ -98,6 +98,7 @@ class AdaptConfig:
     refine: bool = True
     refine_share: float = 0.5
     refine_lr: float = 1e-4
+    refine_ema: float = 0.995
 
 
 @dataclass
@@ -369,7 +370,8 @@ def _refine_stage(model: Any, fit_sc: list[Any], sel_sc: list[Any], samples: Seq
     from stereo_unc.training.adapt_refine import RefineConfig, fit_refine
     from stereo_unc.training.loop import param_digest
 
-    rcfg = RefineConfig(lr=cfg.refine_lr, seed=cfg.seed, checkpoint_seconds=cfg.checkpoint_seconds)
+    rcfg = RefineConfig(lr=cfg.refine_lr, seed=cfg.seed, checkpoint_seconds=cfg.checkpoint_seconds,
+                        ema=cfg.refine_ema)
     budget = max(cfg.refine_share * (deadline - time.time()), MIN_FIT_SECONDS)
     run = fit_refine(model, fit_sc, sel_sc, rcfg, sd / "refine.pt", plan_id, budget, progress, log)
     info = run.to_dict()

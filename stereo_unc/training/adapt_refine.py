@@ -53,6 +53,8 @@ class RefineConfig:
     max_steps: int = 4000
     seed: int = 0
     checkpoint_seconds: float = 60.0
+    #: the weights scored and kept are an exponential moving average of the iterates (stereo_unc.training.resumable)
+    ema: float = 0.995
 
 
 def gamma_full(model: Any, s: Any) -> np.ndarray:
@@ -145,4 +147,4 @@ def fit_refine(model: Any, fit: Sequence[Any], select: Sequence[Any], cfg: Refin
 
     return run_fit(net, opt, rng, loss, evaluate if select else None, max_steps=cfg.max_steps, budget_s=budget_s,
                    select_every=cfg.select_every, ckpt=ckpt, plan=plan, checkpoint_seconds=cfg.checkpoint_seconds,
-                   phase="refine", progress=progress, log=log)
+                   phase="refine", progress=progress, log=log, ema=cfg.ema)
