@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -81,6 +82,36 @@ def test_fit_head_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     assert [h["step"] for h in info["history"]] == list(range(7))
     _, info = A.fit_head(fit, sel, init, 2, 4, 2.0, cfg, ck, "another plan", 60.0)
     assert info["steps"] == 3  # a checkpoint of another plan is not resumed
+
+
+def test_hold_blend_keeps_the_blend_and_refits_the_uncertainty(tmp_path: Path) -> None:
+    """With hold_blend the head's blend logit stays near the starting head's while its MoG-EL outputs move; without
+    it the blend moves too (the GT here says the blend is wrong: gamma is exact, the starting blend is not)."""
+    import torch
+
+    from stereo_unc.models.cues import CueHead
+
+    rng = np.random.default_rng(1)
+    fit = [_scene(rng, f"f{i}") for i in range(2)]
+    fit = [replace(s, gamma=s.gt.copy()) for s in fit]  # gamma exact: the GT pulls the blend towards it
+    torch.manual_seed(0)
+    init = CueHead(6, 2, 4, blend=True).state_dict()
+    ref = CueHead(6, 2, 4, blend=True)
+    ref.load_state_dict(init)
+    c = torch.from_numpy(fit[0].cues.astype(np.float32))[None]
+    ys, xs = (torch.from_numpy(v.ravel()) for v in np.mgrid[0:24, 0:40])
+
+    def moved(hold: float) -> tuple[float, float]:
+        cfg = A.AdaptConfig(max_steps=40, batch=2, crop_h=16, crop_w=16, lr=1e-2, hold_blend=hold)
+        head, _ = A.fit_head(fit, [], init, 2, 4, 2.0, cfg, tmp_path / f"h{hold}.pt", "p", 60.0)
+        with torch.no_grad():
+            a, b = head.at_points(c, ys, xs), ref.at_points(c, ys, xs)
+        return float((a[8] - b[8]).abs().mean()), float((a[:8] - b[:8]).abs().mean())
+
+    free_blend, free_unc = moved(0.0)
+    held_blend, held_unc = moved(100.0)
+    assert held_blend < 0.25 * free_blend
+    assert free_unc > 0 and held_unc > 1.0  # the MoG-EL outputs are refitted either way
 
 
 @pytest.fixture(scope="module")

@@ -99,6 +99,11 @@ class AdaptConfig:
     refine_share: float = 0.5
     refine_lr: float = 1e-4
     refine_ema: float = 0.995
+    #: with GT, after a refinement stage that kept a step: weight of the MSE of the cue head's blend logit to the
+    #: starting head's (0: the blend is refitted too). In the road fits with a fine-tuned refinement no step of a
+    #: freely refitted blend beat the starting head's EPE on the selection pairs (3 of 3 fits; without the stage it
+    #: did, by 0.9 %), and its drift of 0.4-0.6 % there made the steps that ranked better ineligible
+    hold_blend: float = 1.0
 
 
 @dataclass
@@ -281,9 +286,11 @@ def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any
 # ------------------------------------------------------------------------------------------- fitting
 
 
-def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int, alpha_min: float) -> torch.Tensor:
+def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int, alpha_min: float,
+          teacher: Any = None) -> torch.Tensor:
     """MoG-EL loss (NLL + lam * regulariser) around the blended disparity plus w_l1 * smooth-L1 to GT, on up to
-    ``max_pixels`` GT pixels of a random crop of cached scene ``s``."""
+    ``max_pixels`` GT pixels of a random crop of cached scene ``s``; with a ``teacher`` (the starting head) also
+    ``hold_blend`` x the MSE of the blend logit to the teacher's."""
     from stereo_unc.models.hybrid import blend_disparity
     from stereo_unc.training.cue_fit import _crop, _params
 
@@ -298,7 +305,13 @@ def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int,
     d = blend_disparity(torch.from_numpy(d0.ravel()[known]), torch.from_numpy(g.ravel()[known]), out[4 * k])
     yt = torch.from_numpy(y.ravel()[known])
     p = _params(out[: 4 * k].T[:, :, None, None], d[:, None, None, None], k, alpha_min)
-    return mogel.loss(p, yt[:, None, None], None, cfg.lam) + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d, yt)
+    total = mogel.loss(p, yt[:, None, None], None, cfg.lam) + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d, yt)
+    if teacher is not None and cfg.hold_blend > 0:
+        with torch.no_grad():
+            ref = teacher.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
+                                    torch.from_numpy(xs))[4 * k]
+        total = total + cfg.hold_blend * ((out[4 * k] - ref) ** 2).mean()
+    return total
 
 
 def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Tensor], k: int, width: int,
@@ -320,18 +333,19 @@ def fit_head(fit: Sequence[Any], select: Sequence[Any], init: dict[str, torch.Te
     head.load_state_dict(init)
     opt = torch.optim.Adam(head.parameters(), lr=cfg.lr)
     selfsup = radius is not None
-    if selfsup:
-        from stereo_unc.training import adapt_selfsup as ss
-
+    teacher = None
+    if selfsup or cfg.hold_blend > 0:
         teacher = CueHead(int(fit[0].cues.shape[0]), k, width, blend=True)
         teacher.load_state_dict(init)
         teacher.eval()
+    if selfsup:
+        from stereo_unc.training import adapt_selfsup as ss
 
     def one(s: Any) -> torch.Tensor:
         if selfsup:
             return ss.self_loss(head, teacher, s, rng, (cfg.crop_h, cfg.crop_w), cfg.max_pixels, k, int(radius),
                                 cfg.w_unc, cfg.w_logit)
-        return _loss(head, s, rng, cfg, k, alpha_min)
+        return _loss(head, s, rng, cfg, k, alpha_min, teacher)
 
     def loss(step: int) -> torch.Tensor:
         return sum(one(fit[int(rng.integers(len(fit)))]) for _ in range(cfg.batch)) / cfg.batch
@@ -554,7 +568,11 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     if refine:
         fit_sc, sel_sc, refined = _refine_stage(model, fit_sc, sel_sc, samples, sp, key, lw.sha256, cfg, sd,
                                                 plan_id, deadline, progress, log)
-    head, info = fit_head(fit_sc, sel_sc, model.cue.state_dict(), k, width, alpha_min, cfg, sd / "fit.pt", plan_id,
+    hold = bool(refined and refined["best_step"] > 0)  # a fine-tuned refinement: the blend is held (hold_blend)
+    if hold and log:
+        log("the cue head's blend is held at the base head's; its uncertainty is refitted to the new refinement")
+    head, info = fit_head(fit_sc, sel_sc, model.cue.state_dict(), k, width, alpha_min,
+                          cfg if hold else replace(cfg, hold_blend=0.0), sd / "fit.pt", plan_id,
                           max(deadline - time.time(), MIN_FIT_SECONDS), progress, log,
                           radius=None if use_gt else int(model.cfg.radius))
     if use_gt:
