@@ -14,8 +14,7 @@ from stereo_unc.training.resumable import run_fit
 TARGET = torch.tensor([[2.0, -1.0]])
 
 
-def _fit(ckpt: Path, max_steps: int, ema: float, scores: list[float] | None = None
-         ) -> tuple[torch.nn.Module, object, list[torch.Tensor]]:
+def _fit(ckpt: Path, max_steps: int, ema: float) -> tuple[torch.nn.Module, object, list[torch.Tensor]]:
     """A 2-weight linear model fitted by SGD towards TARGET, scored every step; ``iterates``: the weights each
     step starts from."""
     torch.manual_seed(0)
@@ -33,8 +32,6 @@ def _fit(ckpt: Path, max_steps: int, ema: float, scores: list[float] | None = No
     def evaluate(step: int, hist: list[dict]) -> float:
         sc = -float(((m.weight - TARGET) ** 2).sum())
         hist.append({"step": step, "score": sc})
-        if scores is not None:
-            scores.append(sc)
         return sc
 
     run = run_fit(m, opt, rng, loss, evaluate, max_steps=max_steps, budget_s=60.0, select_every=1, ckpt=ckpt,

@@ -100,9 +100,8 @@ class AdaptConfig:
     refine_lr: float = 1e-4
     refine_ema: float = 0.995
     #: with GT, after a refinement stage that kept a step: weight of the MSE of the cue head's blend logit to the
-    #: starting head's (0: the blend is refitted too). In the road fits with a fine-tuned refinement no step of a
-    #: freely refitted blend beat the starting head's EPE on the selection pairs (3 of 3 fits; without the stage it
-    #: did, by 0.9 %), and its drift of 0.4-0.6 % there made the steps that ranked better ineligible
+    #: starting head's, so that only its uncertainty is refitted to the new refinement (0: the blend is refitted
+    #: too; docs/adapt.md, step 4, has the measurements behind it)
     hold_blend: float = 1.0
 
 
@@ -289,8 +288,8 @@ def cache_pairs(samples: Sequence[Any], idx: Sequence[int], key: str, model: Any
 def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int, alpha_min: float,
           teacher: Any = None) -> torch.Tensor:
     """MoG-EL loss (NLL + lam * regulariser) around the blended disparity plus w_l1 * smooth-L1 to GT, on up to
-    ``max_pixels`` GT pixels of a random crop of cached scene ``s``; with a ``teacher`` (the starting head) also
-    ``hold_blend`` x the MSE of the blend logit to the teacher's."""
+    ``max_pixels`` GT pixels of a random crop of cached scene ``s``; with a ``teacher`` (the starting head, given
+    when ``hold_blend`` > 0) also ``hold_blend`` x the MSE of the blend logit to the teacher's."""
     from stereo_unc.models.hybrid import blend_disparity
     from stereo_unc.training.cue_fit import _crop, _params
 
@@ -306,7 +305,7 @@ def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int,
     yt = torch.from_numpy(y.ravel()[known])
     p = _params(out[: 4 * k].T[:, :, None, None], d[:, None, None, None], k, alpha_min)
     total = mogel.loss(p, yt[:, None, None], None, cfg.lam) + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d, yt)
-    if teacher is not None and cfg.hold_blend > 0:
+    if teacher is not None:
         with torch.no_grad():
             ref = teacher.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
                                     torch.from_numpy(xs))[4 * k]
@@ -568,11 +567,11 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
     if refine:
         fit_sc, sel_sc, refined = _refine_stage(model, fit_sc, sel_sc, samples, sp, key, lw.sha256, cfg, sd,
                                                 plan_id, deadline, progress, log)
-    hold = bool(refined and refined["best_step"] > 0)  # a fine-tuned refinement: the blend is held (hold_blend)
-    if hold and log:
+    tuned = bool(refined and refined["best_step"] > 0)  # a refinement step was kept: the blend is held (hold_blend)
+    if tuned and log:
         log("the cue head's blend is held at the base head's; its uncertainty is refitted to the new refinement")
     head, info = fit_head(fit_sc, sel_sc, model.cue.state_dict(), k, width, alpha_min,
-                          cfg if hold else replace(cfg, hold_blend=0.0), sd / "fit.pt", plan_id,
+                          cfg if tuned else replace(cfg, hold_blend=0.0), sd / "fit.pt", plan_id,
                           max(deadline - time.time(), MIN_FIT_SECONDS), progress, log,
                           radius=None if use_gt else int(model.cfg.radius))
     if use_gt:
@@ -589,7 +588,7 @@ def adapt(samples: Sequence[Any], out: str | Path, cfg: AdaptConfig = AdaptConfi
                                                                               "fit_minutes")}},
                       "refine": refine_info}}
     digest = export(model, head, cal, cand, meta, getattr(lw, "pipeline", None),
-                    drop_members=bool(refined and refined["best_step"] > 0))
+                    drop_members=tuned)
     held = [samples[i] for i in sp.held]
     if use_gt:
         rep_base = score_pairs(Predictor(cfg.base, threads=cfg.threads), held, key, progress, "base")

@@ -77,8 +77,12 @@ def run_fit(module: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.
             if log:
                 log(f"resumed the {phase} at step {step} ({spent / 60:.1f} min spent)")
 
-    def scored() -> tuple[float, dict[str, torch.Tensor]]:
-        """The score of the state that is kept (the average with ``ema``) and that state."""
+    def kept() -> dict[str, torch.Tensor]:
+        """A copy of the state a step keeps: the average with ``ema``, else the module's."""
+        return snapshot() if avg is None else {n: v.clone() for n, v in avg.items()}
+
+    def scored() -> float:
+        """The score of the state a step keeps (the module runs the average for it with ``ema``)."""
         live = None
         if avg is not None:
             live = snapshot()
@@ -86,11 +90,10 @@ def run_fit(module: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.
         module.eval()
         with torch.no_grad():
             sc = evaluate(step, hist) if evaluate else float("nan")
-        state = snapshot()
         if live is not None:
             module.load_state_dict(live)
         module.train()
-        return sc, state
+        return sc
 
     def average() -> None:
         if avg is None:
@@ -103,7 +106,7 @@ def run_fit(module: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.
                     avg[n].copy_(v)
 
     if best is None:
-        best = (*scored(), 0)
+        best = (scored(), kept(), 0)
     t0, last_ck = time.time() - spent, time.time()
     budget = max(budget_s, 1.0)
 
@@ -123,18 +126,18 @@ def run_fit(module: torch.nn.Module, opt: torch.optim.Optimizer, rng: np.random.
         opt.step()
         average()
         if evaluate and step % select_every == 0:
-            sel, state = scored()
+            sel = scored()
             if log and hist:
                 log(json.dumps(hist[-1]))
             if sel > best[0]:  # an ineligible step (NaN) never replaces the best
-                best = (sel, state, step)
+                best = (sel, kept(), step)
         if time.time() - last_ck > checkpoint_seconds:
             save()
             last_ck = time.time()
         if progress:
             progress(phase, min(time.time() - t0, budget), budget)
     if evaluate is None:
-        best = (float("nan"), snapshot() if avg is None else {n: v.clone() for n, v in avg.items()}, step)
+        best = (float("nan"), kept(), step)
     save()
     module.load_state_dict(best[1])
     module.eval()
