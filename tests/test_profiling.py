@@ -231,6 +231,36 @@ def test_compare_mog_tiny_overheads() -> None:
     json.loads(dumps(res))
 
 
+def test_default_stages_name_the_ensemble_and_the_cue_head() -> None:
+    """Every conv of the default is in a named stage (the residual stage, soft census and glue, has no
+    convolutions), and the refinement ensemble and the cue head are timed by their hooks."""
+    from stereo_unc.weights import load_weights
+
+    rec = P.profile_model("default", size=(64, 96), repeats=1, warmup=0, threads=1)
+    _check_schema(rec)
+    st = {s["name"]: s for s in rec["stages"]}
+    m = load_weights("default").model
+    assert st["refinement ensemble"]["params"] == sum(p.numel() for p in m.members.parameters())
+    assert st["cue head"]["params"] == sum(p.numel() for p in m.cue.parameters())
+    assert st["refinement ensemble"]["flops"] == 2 * st["refine U-Net"]["flops"]  # two copies of the refinement
+    assert st["cue head"]["flops"] > 0 and st[P.RESIDUAL_STAGE["hybrid"]]["flops"] == 0
+    assert st["refinement ensemble"]["median_s"] > 0 and st["cue head"]["median_s"] > 0
+
+
+def test_compare_mog_of_the_default_strips_every_uncertainty_part() -> None:
+    """The default (a cue-head hybrid with a refinement ensemble): the baseline without heads keeps only the
+    refinement, and the parameters it drops are exactly the uncertainty U-Net's, the cue head's and the
+    members'."""
+    from stereo_unc.weights import load_weights
+
+    res = P.compare_mog("default", ks=(20,), size=(64, 96), repeats=0, threads=1)
+    assert [v["variant"] for v in res["variants"]] == ["no heads", "K=20"]
+    m = load_weights("default").model
+    dropped = sum(p.numel() for part in (m.unc, m.cue, m.members) for p in part.parameters())
+    assert round(res["overhead"][0]["params_m"] * 1e6) == dropped
+    assert res["variants"][0]["flops"]["architecture"]["total"] < res["variants"][1]["flops"]["architecture"]["total"]
+
+
 def test_paper_overhead_is_the_papers_table() -> None:
     p = P.PAPER_OVERHEAD
     assert round(100 * p["gflops"] / p["baseline_gflops"], 2) == p["percent"]

@@ -101,8 +101,9 @@ def count_flops(fn: Callable[[], Any]) -> tuple[int, dict[str, int], dict[str, i
             continue
         root, _, rest = key.partition(".")
         if root in _STACK_ROOTS:  # a conv stack called alone (stereo_unc.models.stacks): the model's own path
-            if not rest:
+            if not rest and f"{root}.{WRAPPERS[root][1]}" in counts:
                 continue  # the wrapper itself: the same count as the stack it wraps
+            # (a stack run through a method, CueHead.half, is not called: the wrapper's count is the stack's)
             rest = model_path(key)
         by_module[rest] = by_module.get(rest, 0) + sum(int(v) for v in ops.values())
     return int(fc.get_total_flops()), by_module, dict(by_op)

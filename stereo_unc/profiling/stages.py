@@ -22,8 +22,12 @@ STAGES: dict[str, tuple[tuple[str, str], ...]] = {
              ("transformer", "transformer"), ("regression/OT", "regression_head"),
              ("CAL", "regression_head.cal"), ("MoG heads", "mog_head")),
     "hybrid": (("coarse matching", "coarse"), ("refine U-Net", "refine"), ("MoG heads", "refine.mog_head"),
-               ("uncertainty U-Net", "unc"), ("MoG heads (in the uncertainty U-Net)", "unc.mog_head")),
+               ("uncertainty U-Net", "unc"), ("MoG heads (in the uncertainty U-Net)", "unc.mog_head"),
+               ("refinement ensemble", "members"), ("cue head", "cue")),
 }
+#: stages whose module is not called as a whole: timed from the first named submodule's start to the last one's
+#: end (a cue head runs through CueHead.half, its 2x2 pooling before ``l1`` is left in the residual stage)
+SPANS: dict[str, tuple[str, str]] = {"cue": ("cue.l1", "cue.net")}
 #: the part of the network in no stage module
 RESIDUAL_STAGE = {
     "sttr": "other (input normalisation, glue)",
@@ -94,8 +98,15 @@ class StageTimer:
         self._handles: list[Any] = []
         for p in paths:
             m = model.get_submodule(p)
-            self._handles.append(m.register_forward_pre_hook(self._pre(p)))
-            self._handles.append(m.register_forward_hook(self._post(p)))
+            if isinstance(m, nn.ModuleList):  # e.g. the refinement ensemble: each member's forwards add up
+                pairs = [(c, c) for c in m]
+            elif p in SPANS:
+                pairs = [(model.get_submodule(SPANS[p][0]), model.get_submodule(SPANS[p][1]))]
+            else:
+                pairs = [(m, m)]
+            for first, last in pairs:
+                self._handles.append(first.register_forward_pre_hook(self._pre(p)))
+                self._handles.append(last.register_forward_hook(self._post(p)))
 
     def _now(self) -> float:
         if self.cuda:

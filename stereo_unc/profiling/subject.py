@@ -86,7 +86,9 @@ def strip_heads(predictor: Any) -> None:
 
     STTR: ``mog_head = None`` (plain STTR, the transformer then keeps no features). Hybrid: the MoG head is
     replaced by :class:`~stereo_unc.profiling.stages.NoMoGHead` and any full-resolution
-    uncertainty branch removed (the upsampling of its one zero channel is the only cost left).
+    uncertainty branch removed (the upsampling of its one zero channel is the only cost left); a cue head (its
+    MoG-EL outputs and blend) and a refinement ensemble (the epistemic split) go too, so the disparity is the
+    refinement's answer, run by the torch forward.
     """
     model = predictor.model
     if model is None:
@@ -97,6 +99,10 @@ def strip_heads(predictor: Any) -> None:
         model.refine.mog_head = NoMoGHead()
         model.head = None  # the full-resolution uncertainty branch (HybridConfig.head_full), if any
         model.unc = None  # the uncertainty U-Net (HybridConfig.unc_branch), if any
+        if getattr(model, "cue", None) is not None:
+            model.cue = None
+            model.members = None
+            model.cfg = replace(model.cfg, cue_head=False, cue_blend=False, members=0)
     predictor.K = None
 
 
