@@ -147,6 +147,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-refine", action="store_true", help="with GT: fit only the cue head (no refinement stage)")
     ap.add_argument("--panels", type=Path, default=None, help="oakd: write the held-out pairs' panels here")
     a = ap.parse_args(argv)
+    there = [f for f in (RESULTS / f"adapt_{a.case}{a.tag}.md", RESULTS / f"adapt_{a.case}{a.tag}.json") if f.exists()]
+    if there and not a.overwrite:  # before the run, not after it
+        raise SystemExit(f"{there[0]} exists (pass --overwrite to replace it)")
     torch.set_num_threads(1)
     if a.case == "oakd":
         return oakd(a, argv)
