@@ -300,15 +300,15 @@ def _loss(head: Any, s: Any, rng: np.random.Generator, cfg: AdaptConfig, k: int,
     if known.size > cfg.max_pixels:
         known = rng.choice(known, cfg.max_pixels, replace=False)
     ys, xs = np.divmod(known, y.shape[1])
-    out = head.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys), torch.from_numpy(xs))
+    pts = (torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys), torch.from_numpy(xs))
+    out = head.at_points(*pts)
     d = blend_disparity(torch.from_numpy(d0.ravel()[known]), torch.from_numpy(g.ravel()[known]), out[4 * k])
     yt = torch.from_numpy(y.ravel()[known])
     p = _params(out[: 4 * k].T[:, :, None, None], d[:, None, None, None], k, alpha_min)
     total = mogel.loss(p, yt[:, None, None], None, cfg.lam) + cfg.w_l1 * torch.nn.functional.smooth_l1_loss(d, yt)
     if teacher is not None:
         with torch.no_grad():
-            ref = teacher.at_points(torch.from_numpy(c.astype(np.float32))[None], torch.from_numpy(ys),
-                                    torch.from_numpy(xs))[4 * k]
+            ref = teacher.at_points(*pts)[4 * k]
         total = total + cfg.hold_blend * ((out[4 * k] - ref) ** 2).mean()
     return total
 
