@@ -257,20 +257,28 @@ def moment_maps(rows: Callable[[int, int], np.ndarray], h: int, w: int, k: int, 
     return {"aleatoric": ale, "epistemic": epi, "components": comp}
 
 
-def ensemble_split(aleatoric: np.ndarray, epistemic: np.ndarray, ens_var: np.ndarray) -> dict[str, np.ndarray]:
+def ensemble_split(aleatoric: np.ndarray, epistemic: np.ndarray, ens_var: np.ndarray,
+                   novelty: float = 0.0) -> dict[str, np.ndarray]:
     """The aleatoric / epistemic split of a model with a refinement ensemble (HybridConfig.members), from MoG-EL's
     calibrated moments (``aleatoric`` + ``epistemic`` = the total variance V of Eq. ``uncertainty``) and the
     variance of the ensemble's disparities ``ens_var`` (stereo_unc.cue_hybrid.ensemble_variance), all [H,W] px^2.
 
     MoG-EL's own split (E[sigma^2] against E[sigma^2] / nu) rests on the evidence nu, which one label per pixel
     does not pin down. Here the total stays V (so the intervals and their coverage are unchanged) and is split by
-    what the members disagree on: epistemic = min(ens_var, V), the spread that the networks' training leaves open
-    (content and conditions unlike it); aleatoric = V - epistemic, what stays when the networks agree (sensor
-    noise, occlusion, ambiguous matches). Returns ``aleatoric`` and ``epistemic`` so split, float32, and MoG-EL's
-    own maps as ``mogel_aleatoric`` / ``mogel_epistemic``."""
+    what the members disagree on: e = min(ens_var, V), the spread that the networks' training leaves open
+    (content and conditions unlike it); V - e is what stays when the networks agree (sensor noise, occlusion,
+    ambiguous matches). ``novelty`` (``n`` in [0, 1), stereo_unc.novelty: how far the image lies outside the
+    training images) moves that fraction of the agreed part too: epistemic = e + n (V - e), aleatoric =
+    (1 - n) (V - e). Returns ``aleatoric`` and ``epistemic`` so split, float32, and MoG-EL's own maps as
+    ``mogel_aleatoric`` / ``mogel_epistemic``."""
+    if not 0.0 <= novelty < 1.0:
+        raise ValueError(f"ensemble_split: novelty must be in [0, 1), got {novelty}")
     total = aleatoric.astype(np.float64) + epistemic
     e = np.minimum(ens_var.astype(np.float64), total)
     with np.errstate(invalid="ignore"):
         a = np.where(np.isposinf(total), np.inf, total - e)
+    if novelty:
+        e = e + novelty * a
+        a = a * (1.0 - novelty)
     return {"aleatoric": a.astype(np.float32), "epistemic": e.astype(np.float32),
             "mogel_aleatoric": aleatoric, "mogel_epistemic": epistemic}

@@ -117,6 +117,12 @@ class Predictor:
         if not self.pipeline.calibration:  # the predictive distribution as the network outputs it
             self.calibration_scale, self.calibration_power, self.calibration_tail = 1.0, 0.0, 1.0
             self.calibration_texture_power = 0.0
+        from stereo_unc.novelty import ensemble_reference
+
+        #: the record's novelty reference (stereo_unc.novelty) and the novelty of the image under way
+        self._novelty_ref = ensemble_reference(self.describe(), int(getattr(getattr(self.model, "cfg", None),
+                                                                            "members", 0) or 0))
+        self._novelty: dict[str, Any] | None = None
 
     @property
     def name(self) -> str:
@@ -192,6 +198,16 @@ class Predictor:
         """Whether the predictive distribution is rescaled (a calibration other than the identity)."""
         return bool(self.K) and is_calibrated(self.calibration_scale, self.calibration_power, self.calibration_tail,
                                               self.calibration_texture_power)
+
+    def _image_terms(self, left: np.ndarray) -> None:
+        """The per-image terms of uint8 working left view ``left``: its texture (the calibration's factor,
+        stereo_unc.mogel_maps.image_scale) and its novelty (stereo_unc.novelty), where the weights use them."""
+        from stereo_unc.mogel_maps import image_texture
+        from stereo_unc.novelty import image_novelty
+
+        if self.calibration_texture_power != 0.0:
+            self._texture = image_texture(left)
+        self._novelty = None if self._novelty_ref is None else image_novelty(left, self._novelty_ref)
 
     def _image_scale(self) -> float:
         """The calibration scale of the image under way (stereo_unc.mogel_maps.image_scale of its texture)."""
@@ -334,11 +350,9 @@ class Predictor:
                         keep_params: bool = True) -> Prediction:
         """A :class:`Prediction` for float tensors [1,3,H,W] in [0, 1] (e.g. adversarial images that are not
         uint8), built by the same maps -> moments -> summary path as :meth:`predict`."""
-        from stereo_unc.mogel_maps import image_texture
-
         out = self.forward(left_t, right_t, max_disp, prior)
-        if self.calibration_texture_power != 0.0:  # the calibration's per-image factor, of the image as uint8
-            self._texture = image_texture((left_t[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy())
+        if self.calibration_texture_power != 0.0 or self._novelty_ref is not None:  # per-image terms, of the uint8
+            self._image_terms((left_t[0].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy())
         return self._run(None, None, max_disp, keep_params, {}, batched=(out, 0))  # type: ignore[arg-type]
 
     @torch.no_grad()
@@ -421,8 +435,10 @@ class Predictor:
                                           alpha_min))
             if "ens_var" in out:  # a refinement ensemble: the total split by the members' disagreement
                 from stereo_unc.mogel_maps import ensemble_split
+                from stereo_unc.novelty import novelty_value
 
-                maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"][i].numpy()))
+                maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"][i].numpy(),
+                                           novelty_value(self._novelty)))
             if keep_params or self._levels:
                 full = F.interpolate(half, size=(h, w), mode="bilinear", align_corners=False)
                 k = self.K
@@ -469,10 +485,8 @@ class Predictor:
              tile_overlap: int | None = None,
              given: tuple[np.ndarray, np.ndarray, int] | None = None) -> Prediction:
         t = time.perf_counter()
-        if left is not None and self.calibration_texture_power != 0.0:
-            from stereo_unc.mogel_maps import image_texture
-
-            self._texture = image_texture(left)  # the working left view: the calibration's per-image factor
+        if left is not None:
+            self._image_terms(left)  # of the working left view
         if batched is not None:  # predict_many already ran the network on the whole batch
             band_sums: list[dict[str, np.ndarray]] = [{}]
             maps = self._band_maps(None, None, md, None, None, keep_params, band_sums[0],  # type: ignore[arg-type]
@@ -538,6 +552,8 @@ class Predictor:
             if self.calibration_texture_power != 0.0:
                 pred.meta["calibration_image"] = {"texture": round(float(self._texture or 0.0), 4),
                                                   "scale": round(self._image_scale(), 6)}
+            if self._novelty is not None:
+                pred.meta["novelty"] = self._novelty
         else:
             notes.append("no MoG-EL heads in these weights: no uncertainty outputs")
         timings["moments"] = time.perf_counter() - t

@@ -27,6 +27,7 @@ from stereo_unc.inference.tiling import maps_maybe_banded
 from stereo_unc.lite.graphs import lite_spec, verify_graphs
 from stereo_unc.lite.model import LiteHybrid
 from stereo_unc.mogel_maps import ensemble_split, image_scale, image_texture, moment_maps
+from stereo_unc.novelty import ensemble_reference, image_novelty, novelty_value
 
 
 class LitePredictor:
@@ -76,6 +77,9 @@ class LitePredictor:
         if not self.pipeline.calibration:
             self.calibration_scale, self.calibration_power, self.calibration_tail = 1.0, 0.0, 1.0
             self.calibration_texture_power = 0.0
+        #: the record's novelty reference (stereo_unc.novelty) and the novelty of the image under way
+        self._novelty_ref = ensemble_reference(self.describe(), int(getattr(cfg, "members", 0) or 0))
+        self._novelty: dict[str, Any] | None = None
 
     @property
     def name(self) -> str:
@@ -125,6 +129,7 @@ class LitePredictor:
         left, right = prepare_pair(left, right, meta, steps=self.pipeline.photometric)
         if self.calibration_texture_power != 0.0:
             self._texture = image_texture(left)  # the working left view: the calibration's per-image factor
+        self._novelty = None if self._novelty_ref is None else image_novelty(left, self._novelty_ref)
         md = search_range(left, right, max_disp, sx, meta)  # the hybrid needs a range: its pipelines estimate one
         timings["range"] = time.perf_counter() - t
         pred = self._run(left, right, md, timings, tile_rows, tile_overlap)
@@ -170,6 +175,8 @@ class LitePredictor:
         if self.calibration_texture_power != 0.0:
             pred.meta["calibration_image"] = {"texture": round(float(self._texture or 0.0), 4),
                                               "scale": round(self._image_scale(), 6)}
+        if self._novelty is not None:
+            pred.meta["novelty"] = self._novelty
         timings["moments"] = time.perf_counter() - t
         pred.meta["outputs"] = output_names(pred)
         pred.meta["notes"] = ["this model predicts no occlusion"]
@@ -187,5 +194,6 @@ class LitePredictor:
                                 self._image_scale(), self.calibration_power, float(self.model.cfg.alpha_min),
                                 self.calibration_tail))
         if "ens_var" in out:  # a refinement ensemble: the total split by the members' disagreement
-            maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"]))
+            maps.update(ensemble_split(maps["aleatoric"], maps["epistemic"], out["ens_var"],
+                                       novelty_value(self._novelty)))
         return maps
