@@ -156,22 +156,21 @@ def image_novelty(img: np.ndarray, ref: NoveltyReference) -> dict[str, Any]:
             "statistics": {f: round(v, 3) for f, v in stats.items()}}
 
 
-_CACHE: dict[str, NoveltyReference | None] = {}
+_CACHE: dict[tuple[str, str], NoveltyReference | None] = {}
 
 
-def reference_for(described: dict[str, Any]) -> NoveltyReference | None:
-    """The ``[novelty]`` table of the weights record of a predictor's ``describe()``: a registered record with
-    its sha256, else the record beside a weights file given by path (stereo_unc.record_sidecar); None when there
-    is none."""
+def reference_for(described: dict[str, Any], record: Any = None) -> NoveltyReference | None:
+    """The ``[novelty]`` table of the weights record of a predictor's ``describe()``: ``record`` (the predictor's
+    own, where it has one), a registered record with its sha256, else the record beside a weights file given by
+    path (stereo_unc.record_sidecar); None when there is none."""
     from stereo_unc.weights import records
 
-    sha = str(described.get("sha256") or "")
+    sha, source = str(described.get("sha256") or ""), str(described.get("weights") or "")
     if not sha:
         return None
-    if sha not in _CACHE:
+    if (sha, source) not in _CACHE:  # by source too: the same file may gain a record beside it (adapt writes one)
         found = None
-        recs = list(records().values())
-        source = str(described.get("weights") or "")
+        recs = ([record] if record is not None else []) + list(records().values())
         if source.endswith(".pt"):
             from stereo_unc.record_sidecar import sidecar_record
 
@@ -181,14 +180,14 @@ def reference_for(described: dict[str, Any]) -> NoveltyReference | None:
             if rec.sha256 == sha and "novelty" in rec.data:
                 found = NoveltyReference.from_table(rec.data["novelty"], f"weights record {rec.name}")
                 break
-        _CACHE[sha] = found
-    return _CACHE[sha]
+        _CACHE[(sha, source)] = found
+    return _CACHE[(sha, source)]
 
 
-def ensemble_reference(described: dict[str, Any], members: int) -> NoveltyReference | None:
+def ensemble_reference(described: dict[str, Any], members: int, record: Any = None) -> NoveltyReference | None:
     """The reference a predictor splits with: its record's (:func:`reference_for`) when its model has a
     refinement ensemble (``members`` > 0; the novelty term only moves part of the ensemble split), else None."""
-    return reference_for(described) if members > 0 else None
+    return reference_for(described, record) if members > 0 else None
 
 
 def novelty_value(found: dict[str, Any] | None) -> float:

@@ -134,15 +134,17 @@ def write_record(path: Path, record: dict[str, Any]) -> None:
 
 def adapted_record(out: Path, digest: str, base: Any, model: Any, report: dict[str, Any]) -> dict[str, Any]:
     """The record of adapted weights ``out`` (sha256 ``digest``) made from loaded base weights ``base`` (with
-    ``model``): the base record's licence and pipeline, the adapted config, and the held-out report."""
+    ``model``): the base record's licence and pipeline, the adapted config, and the held-out report; the base's
+    ``[novelty]`` table (stereo_unc.novelty) where the adapted weights keep its refinement ensemble."""
     from stereo_unc.io.checkpoint import load_safely
     from stereo_unc.weights import get_record
 
     try:
         brec = get_record(base.source)
         licence, pipeline, base_name = brec.licence, brec.data.get("pipeline"), brec.name
+        novelty = brec.data.get("novelty")
     except WeightsError:
-        licence, pipeline, base_name = "same as the base weights", None, base.source
+        licence, pipeline, base_name, novelty = "same as the base weights", None, base.source, None
     cfg = {k: v for k, v in load_safely(out)["model_config"].items() if v is not None}
     b, a = report["base"]["summary"], report["adapted"]["summary"]
     selfsup = report.get("mode") == "self-supervised"
@@ -172,4 +174,6 @@ def adapted_record(out: Path, digest: str, base: Any, model: Any, report: dict[s
     }
     if pipeline is not None:
         rec["pipeline"] = pipeline
+    if novelty is not None and cfg.get("members"):  # the base's members, not refit: what they saw is unchanged
+        rec["novelty"] = novelty
     return rec

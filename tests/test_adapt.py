@@ -190,6 +190,24 @@ def test_written_record_loads_through_predict_and_weights_show(adapted: dict, pa
     assert rc == 0 and any(pred.iterdir())
 
 
+def test_the_adapted_record_keeps_the_base_novelty_reference_with_its_members(adapted: dict, pairs: Path) -> None:
+    """Only the cue head was refit (no selection pairs): the base's members and so its [novelty] table stay, and a
+    prediction through the path reports the novelty of its pair."""
+    import tomllib
+
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.io.images import read_pair
+    from stereo_unc.weights import get_record, load_weights
+
+    out: Path = adapted["out"]
+    assert load_weights(str(out)).model.cfg.members == 2
+    rec = tomllib.loads(out.with_suffix(".toml").read_text())
+    assert rec["novelty"] == get_record("default").data["novelty"]
+    left, right = read_pair(pairs / "left" / "p0.png", pairs / "right" / "p0.png")
+    nov = Predictor(str(out), threads=1).predict(left, right, max_disp=16).meta["novelty"]
+    assert set(nov) == {"novelty", "distance", "outside", "statistics"}
+
+
 def test_existing_output_is_refused_and_kept(adapted: dict, pairs: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out: Path = adapted["out"]
     before = out.read_bytes()

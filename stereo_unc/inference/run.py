@@ -174,6 +174,8 @@ def predict_one(predictor: StereoPredictor, left_path: Path, right_path: Path, s
     }
     if "summary" in pred.meta:
         rec["summary"] = pred.meta["summary"]
+    if "novelty" in pred.meta:  # how far the left view lies outside the ensemble's training images (stereo_unc.novelty)
+        rec["novelty"] = pred.meta["novelty"]
     outs = PairOutputs(stem=stem, disparity=disp, left=left, aleatoric=pred.aleatoric, epistemic=pred.epistemic,
                        mogel_aleatoric=pred.mogel_aleatoric, mogel_epistemic=pred.mogel_epistemic,
                        components=pred.components, occlusion=pred.occlusion, depth=depth, points=points,

@@ -78,7 +78,8 @@ class LitePredictor:
             self.calibration_scale, self.calibration_power, self.calibration_tail = 1.0, 0.0, 1.0
             self.calibration_texture_power = 0.0
         #: the record's novelty reference (stereo_unc.novelty) and the novelty of the image under way
-        self._novelty_ref = ensemble_reference(self.describe(), int(getattr(cfg, "members", 0) or 0))
+        self._novelty_ref = ensemble_reference(self.describe(), int(getattr(cfg, "members", 0) or 0),
+                                               self.record)
         self._novelty: dict[str, Any] | None = None
 
     @property

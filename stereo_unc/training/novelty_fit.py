@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from stereo_unc.novelty import FEATURES, NoveltyReference, image_statistics, log_statistics
+from stereo_unc.novelty import NoveltyReference, image_statistics, log_statistics
 
 
 def reference_images(root: str | Path, copies: tuple[str, ...], steps: tuple[str, ...]) -> list[dict[str, Any]]:
@@ -37,11 +37,9 @@ def reference_images(root: str | Path, copies: tuple[str, ...], steps: tuple[str
 
 def table_text(ref: NoveltyReference, made_by: str) -> str:
     """The ``[novelty]`` table as TOML text, with a comment saying how it was made."""
-    t = ref.to_table()
-    lines = [f"# made by {made_by}", "[novelty]", "features = [" + ", ".join(f'"{f}"' for f in FEATURES) + "]"]
-    lines += [f"{k} = [" + ", ".join(repr(v) for v in t[k]) + "]" for k in ("low", "high", "spread")]
-    lines.append(f"images = {t['images']}")
-    return "\n".join(lines) + "\n"
+    from stereo_unc.record_sidecar import dumps
+
+    return f"# made by {made_by}\n" + dumps({"novelty": ref.to_table()}).lstrip("\n")
 
 
 def main(argv: list[str] | None = None) -> None:
