@@ -20,12 +20,15 @@ adapt`` extends its range with the user's fit pairs):
     high = [...]    # the largest
     spread = [...]  # the standard deviation of u over them (at least SPREAD_FLOOR)
 
-The image's distance is ``d = sqrt(sum_i z_i^2)``, ``z_i = max(0, low_i - u_i, u_i - high_i) / spread_i`` (0 inside
-the reference's range), and its novelty ``n = NOVELTY_MAX (1 - exp(-d))``. ensemble_split then moves the fraction
-``n`` of what the members agree on to the epistemic map: ``epistemic = e + n (V - e)``, ``aleatoric = (1 - n)
-(V - e)`` (``e`` the ensemble's variance, ``V`` the total). The total, its ranking and the intervals are unchanged.
-``NOVELTY_MAX`` = 1/2 is a fixed rule, not fitted: on an input of a new kind at most half of the agreed spread is
-called reducible, so the aleatoric map keeps its picture (occlusions, borders, flat regions) at half its size.
+The image's distance is ``d = sqrt(sum_i z_i^2)``, ``z_i = max(0, max(low_i - u_i, u_i - high_i) / spread_i -
+MARGIN)``: 0 inside the reference's range and within MARGIN spreads of it (the range is that of a sample of a few
+dozen scenes, narrower than what they stand for; chosen on the validation split, where one clean KITTI frame lies
+0.013 spreads above the training frames' contrast). Its novelty is ``n = NOVELTY_MAX (1 - exp(-d))``.
+ensemble_split then moves the fraction ``n`` of what the members agree on to the epistemic map: ``epistemic = e +
+n (V - e)``, ``aleatoric = (1 - n) (V - e)`` (``e`` the ensemble's variance, ``V`` the total). The total, its
+ranking and the intervals are unchanged. ``NOVELTY_MAX`` = 1/2 is a fixed rule, not fitted: on an input of a new
+kind at most half of the agreed spread is called reducible, so the aleatoric map keeps its picture (occlusions,
+borders, flat regions) at half its size.
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ STAT_FLOOR = 1.0
 SPREAD_FLOOR = 0.05
 #: the largest fraction of the agreed variance moved to the epistemic map
 NOVELTY_MAX = 0.5
+#: how far outside the reference's range (in spreads) an image still counts as inside it
+MARGIN = 0.5
 
 
 def image_statistics(img: np.ndarray) -> dict[str, float]:
@@ -132,10 +137,11 @@ class NoveltyReference:
                 "images": self.images}
 
     def excess(self, stats: dict[str, float]) -> np.ndarray:
-        """Per feature, how far the image's log statistic lies outside the range, in spreads (0 inside)."""
+        """Per feature, how far the image's log statistic lies outside the range, in spreads, less :data:`MARGIN`
+        (0 inside the range and within the margin)."""
         u = log_statistics(stats)
         lo, hi, s = np.array(self.low), np.array(self.high), np.array(self.spread)
-        return np.maximum(0.0, np.maximum(lo - u, u - hi)) / s
+        return np.maximum(0.0, np.maximum(lo - u, u - hi) / s - MARGIN)
 
 
 def novelty_of(distance: float) -> float:

@@ -14,6 +14,7 @@ from stereo_unc.errors import WeightsError
 from stereo_unc.mogel_maps import ensemble_split
 from stereo_unc.novelty import (
     FEATURES,
+    MARGIN,
     NOVELTY_MAX,
     NoveltyReference,
     image_novelty,
@@ -72,7 +73,12 @@ def test_reference_range_distance_and_novelty() -> None:
     assert not ref.excess(inside).any()
     assert image_novelty(np.full((8, 8, 3), 100, np.uint8), ref)["outside"] == ["colourfulness", "luma_contrast"]
     far = dict(inside, colourfulness=0.0)  # log(max(0, 1)) = 0: log(20) / spread spreads below the range
-    assert ref.excess(far)[0] == pytest.approx(math.log(20.0) / ref.spread[0]) and ref.excess(far)[1:].sum() == 0
+    assert ref.excess(far)[0] == pytest.approx(math.log(20.0) / ref.spread[0] - MARGIN)
+    assert ref.excess(far)[1:].sum() == 0
+    near = dict(inside, luma_mean=120.0 * math.exp(0.9 * MARGIN * ref.spread[1]))  # within the margin: inside
+    assert not ref.excess(near).any()
+    beyond = dict(inside, luma_mean=120.0 * math.exp(1.5 * MARGIN * ref.spread[1]))
+    assert ref.excess(beyond)[1] == pytest.approx(0.5 * MARGIN)
     assert novelty_of(0.0) == 0.0 and novelty_of(1.0) == pytest.approx(NOVELTY_MAX * (1 - math.exp(-1)))
     values = [novelty_of(d) for d in (0.0, 0.5, 1.0, 3.0, 30.0)]
     assert values == sorted(values) and values[-1] <= NOVELTY_MAX
