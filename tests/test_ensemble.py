@@ -141,3 +141,52 @@ def test_fit_member_moves_the_refinement_and_writes_weights_that_load(tmp_path: 
     loaded = load_weights(str(out))
     assert loaded.model.cfg.members == 2 and len(loaded.model.members) == 2
     assert torch.equal(loaded.model.members[1].full[0].weight, sd["full.0.weight"])
+
+
+def test_consistency_pairs_crops_and_penalises_a_noise_dependent_deviation(tmp_path: Path,
+                                                                         member_models: tuple) -> None:
+    """With ``consistency`` the crops come in pairs (a scene and its noisy copy, at the same place); the term is 0
+    for a member equal to the refinement, and positive for one whose deviation from it changes with the noise;
+    the seeded fit moves the member and repeats."""
+    from stereo_unc.classical.corrupt import parse_corruptions
+    from stereo_unc.data.synthetic import SynthConfig, render_pair
+    from stereo_unc.inference.predictor import Predictor
+    from stereo_unc.training import adapt as A
+    from stereo_unc.training import ensemble as E
+    from stereo_unc.training.cue_fit import cache_scene
+    from stereo_unc.weights import LoadedWeights, load_weights
+
+    base, m = member_models
+    lw = load_weights("default")
+    pr = Predictor(loaded=LoadedWeights(A.unblended(base), "t", lw.sha256, "t"))
+    scenes = []
+    for i in range(2):
+        s = render_pair(30 + i, SynthConfig(height=64, width=120, max_disp=20.0))
+        left, right = parse_corruptions("noise:3")[0].apply(s["left"], s["right"], f"p{i}")
+        scenes.append(cache_scene(pr, s["left"], s["right"], s["disp"], 32, "kitti", f"p{i}", refine_inputs=True))
+        scenes.append(cache_scene(pr, left, right, s["disp"], 32, "kitti", f"p{i}@noise-3", refine_inputs=True))
+    groups = E.scene_copies(scenes)
+    assert sorted(groups) == ["p0", "p1"] and sorted(groups["p0"]) == ["clean", "noise:3"]
+    cfg = E.MemberConfig(steps=3, lr=1e-3, batch=2, crop_h=48, crop_w=96, consistency=1.0)
+    rng = np.random.default_rng(0)
+    xc, dc, xn, dn, gt = E.paired_batch(groups, ["p0", "p1"], rng, cfg)
+    assert xc.shape == xn.shape == (2, scenes[0].refine_in.shape[0], 48, 96) and gt.shape == dc.shape == (2, 1, 48, 96)
+    assert not torch.equal(xc, xn) and not torch.equal(xc[:, :3], xn[:, :3])  # the copy's image differs
+    batch = (xc, dc, xn, dn, gt)
+    from stereo_unc.training.adapt_refine import crop_loss
+
+    fit = 0.5 * (crop_loss(base, xc, dc, gt) + crop_loss(base, xn, dn, gt))
+    with torch.no_grad():
+        assert float(E.consistency_loss(base, base, batch, 1.0)) == pytest.approx(float(fit), rel=1e-6)
+        perturbed = copy.deepcopy(base)
+        perturbed.refine.load_state_dict(m.members[1].state_dict())  # the perturbed member of member_models
+        more = float(E.consistency_loss(perturbed, base, batch, 1.0)) - float(
+            0.5 * (crop_loss(perturbed, xc, dc, gt) + crop_loss(perturbed, xn, dn, gt)))
+        assert more > 0
+    sd = E.fit_member(base, scenes, 1, cfg, tmp_path / "c.ckpt")
+    again = E.fit_member(base, scenes, 1, cfg, tmp_path / "c2.ckpt")
+    ref = base.refine.state_dict()
+    assert any(not torch.equal(v, ref[n]) for n, v in sd.items())
+    assert all(torch.equal(v, again[n]) for n, v in sd.items())
+    with pytest.raises(ValueError, match="clean copy"):
+        E.paired_batch(E.scene_copies(scenes[:1]), ["p0"], rng, cfg)

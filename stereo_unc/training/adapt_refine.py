@@ -109,16 +109,24 @@ def crop_batch(scenes: Sequence[Any], rng: np.random.Generator, cfg: RefineConfi
             torch.from_numpy(np.stack(gs))[:, None])
 
 
-def crop_loss(model: Any, x: torch.Tensor, d0: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
-    """Smooth-L1 of gamma to the GT over the GT pixels of a crop batch (zero when it has none)."""
+def crop_gamma(model: Any, x: torch.Tensor, d0: torch.Tensor) -> torch.Tensor:
+    """gamma [B,1,h,w] of ``model``'s refinement on a crop batch (input maps ``x``, prior ``d0``)."""
     from stereo_unc.models.hybrid import refined_disparity
 
-    res = model.refine(x)[0]
-    g = refined_disparity(model.cfg, d0, res, x[:, VALID : VALID + 1])
+    return refined_disparity(model.cfg, d0, model.refine(x)[0], x[:, VALID : VALID + 1])
+
+
+def gt_loss(g: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 of ``g`` to the GT over its GT pixels (zero when it has none)."""
     known = torch.isfinite(gt) & (gt > 0)
     if not bool(known.any()):
         return (g * 0.0).sum()
     return F.smooth_l1_loss(g[known], gt[known])
+
+
+def crop_loss(model: Any, x: torch.Tensor, d0: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 of gamma to the GT over the GT pixels of a crop batch (zero when it has none)."""
+    return gt_loss(crop_gamma(model, x, d0), gt)
 
 
 def fit_refine(model: Any, fit: Sequence[Any], select: Sequence[Any], cfg: RefineConfig, ckpt: Path, plan: str,

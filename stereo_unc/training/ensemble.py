@@ -2,7 +2,7 @@
 whose disagreement is the epistemic variance (stereo_unc.mogel_maps.ensemble_split).
 
     python -m stereo_unc.training.ensemble --root REAL_DEV --work DIR --out W.pt [--base default] [--members 2]
-        [--steps 300] [--corrupt noise:1,noise:2,noise:3] [--threads N] [--overwrite]
+        [--steps 300] [--corrupt noise:1,noise:2,noise:3] [--consistency W] [--threads N] [--overwrite]
 
 1. Cache (resumable, ``DIR/cache``): every real-dev *training* scene (stereo_unc.training.realdev.split) and its
    ``--corrupt`` copies (stereo_unc.classical.corrupt: ``noise:S`` is the reference camera's Poisson-Gaussian
@@ -12,13 +12,19 @@ whose disagreement is the epistemic variance (stereo_unc.mogel_maps.ensemble_spl
 2. Fit each member i (seed i + 1): a copy of the base refinement, fine-tuned for ``--steps`` Adam steps on a
    bootstrap of the cached scenes (as many draws with replacement as there are scenes), with the loss of
    stereo_unc.training.adapt_refine (smooth-L1 of gamma to the GT on 192x384 crops). No selection: a member is
-   its last step. Resumable per member (``DIR/member{i}.ckpt``).
+   its last step. Resumable per member (``DIR/member{i}.ckpt``). With ``--consistency W`` > 0 the bootstrap draws
+   scenes, each crop is taken at the same place from the clean scene and one of its noisy copies, the GT loss is
+   the mean over both, and ``W`` times a difference-consistency term is added: smooth-L1 between the member's
+   deviation from the base refinement on the noisy crop, ``gamma_m(noisy) - gamma_r(noisy)``, and the same
+   deviation on the clean crop (held fixed). The members then differ from the refinement, and so from each other,
+   by what the scene leaves open, not by how each of them responds to the noise.
 3. Write ``W.pt``: the base weights with the members (``members.{i}.*``) and ``members = N`` in its config; the
    base's own networks, calibration and outputs other than the split are unchanged.
 
 Sensor noise is in the members' data on purpose: what they were trained on they agree on, so noise stays in the
-aleatoric part; content and conditions they did not see (other image sizes, no colour, another camera) make them
-disagree. The bootstrap and the seeds make the members differ where the data leaves the answer open.
+aleatoric part (the consistency term makes that hold at each noise level they saw); content and conditions they
+did not see (other image sizes, no colour, another camera) make them disagree. The bootstrap and the seeds make
+the members differ where the data leaves the answer open.
 """
 
 from __future__ import annotations
@@ -33,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 #: the corruptions of the training scenes that the members also see (stereo_unc.classical.corrupt)
 CORRUPT = ("noise:1", "noise:2", "noise:3")
@@ -47,6 +54,8 @@ class MemberConfig:
     batch: int = 4
     crop_h: int = 192
     crop_w: int = 384
+    #: weight of the difference-consistency term between a noisy copy and its clean scene (0: none; module docstring)
+    consistency: float = 0.0
 
 
 def cache_scenes(root: str | Path, out_dir: str | Path, base: str = "default", corruptions: Sequence[str] = CORRUPT,
@@ -81,6 +90,57 @@ def load_scenes(paths: Sequence[Path]) -> list[Any]:
     return out
 
 
+def scene_copies(scenes: Sequence[Any]) -> dict[str, dict[str, Any]]:
+    """The cached scenes grouped by scene: ``{name: {"clean": s, "noise:1": s, ...}}`` (a cached name is
+    ``NAME`` or ``NAME@CORRUPTION``)."""
+    groups: dict[str, dict[str, Any]] = {}
+    for s in scenes:
+        base, _, corr = s.name.partition("@")
+        groups.setdefault(base, {})[corr.replace("-", ":") or "clean"] = s
+    return groups
+
+
+def paired_batch(groups: dict[str, dict[str, Any]], names: Sequence[str], rng: np.random.Generator,
+                 cfg: MemberConfig) -> tuple[torch.Tensor, ...]:
+    """``cfg.batch`` crops of random scenes among ``names``, each at the same place in the clean scene and in one
+    random copy of it: (inputs, d0) of the clean crops, (inputs, d0) of the copies, and the GT [B,1,h,w]; a scene
+    smaller than the crop is cropped to its own size (then the batch is one crop)."""
+    from stereo_unc.training.data import crop_origin
+
+    cols: list[list[np.ndarray]] = [[], [], [], [], []]
+    for _ in range(cfg.batch):
+        g = groups[names[int(rng.integers(len(names)))]]
+        copies = sorted(k for k in g if k != "clean")
+        if "clean" not in g or not copies:
+            raise ValueError("the consistency term needs each scene's clean copy and at least one corrupted copy")
+        c, n = g["clean"], g[copies[int(rng.integers(len(copies)))]]
+        hh, ww = c.d0.shape
+        ch, cw = min(cfg.crop_h, hh), min(cfg.crop_w, ww)
+        y0, x0 = crop_origin(np.isfinite(c.gt), ch, cw, rng)
+        rows, cols_ = slice(y0, y0 + ch), slice(x0, x0 + cw)
+        for i, a in enumerate((c.refine_in[:, rows, cols_].astype(np.float32), c.d0[rows, cols_],
+                               n.refine_in[:, rows, cols_].astype(np.float32), n.d0[rows, cols_], c.gt[rows, cols_])):
+            cols[i].append(a)
+        if (ch, cw) != (cfg.crop_h, cfg.crop_w):
+            break
+    xc, dc, xn, dn, gt = (torch.from_numpy(np.stack(a)) for a in cols)
+    return xc, dc[:, None], xn, dn[:, None], gt[:, None]
+
+
+def consistency_loss(member: Any, base: Any, batch: tuple[torch.Tensor, ...], weight: float) -> torch.Tensor:
+    """The member's loss on a :func:`paired_batch` (module docstring): the mean GT loss of the clean and the noisy
+    crops plus ``weight`` times smooth-L1 between its deviation from ``base``'s refinement on the noisy crops and
+    that on the clean crops (held fixed)."""
+    from stereo_unc.training.adapt_refine import crop_gamma, gt_loss
+
+    xc, dc, xn, dn, gt = batch
+    gc, gn = crop_gamma(member, xc, dc), crop_gamma(member, xn, dn)
+    with torch.no_grad():
+        rc, rn = crop_gamma(base, xc, dc), crop_gamma(base, xn, dn)
+    fit = 0.5 * (gt_loss(gc, gt) + gt_loss(gn, gt))
+    return fit + weight * F.smooth_l1_loss(gn - rn, (gc - rc).detach())
+
+
 def fit_member(model: Any, scenes: Sequence[Any], seed: int, cfg: MemberConfig, ckpt: Path,
                log: Callable[[str], None] | None = None) -> dict[str, torch.Tensor]:
     """Step 2 of the module docstring for one member: the fine-tuned copy of ``model.refine``'s state."""
@@ -90,12 +150,21 @@ def fit_member(model: Any, scenes: Sequence[Any], seed: int, cfg: MemberConfig, 
     m = copy.deepcopy(model).train()
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    boot = [scenes[int(i)] for i in rng.integers(0, len(scenes), len(scenes))]
-    rc = RefineConfig(lr=cfg.lr, batch=cfg.batch, crop_h=cfg.crop_h, crop_w=cfg.crop_w, seed=seed)
     opt = torch.optim.Adam(m.refine.parameters(), lr=cfg.lr)
+    if cfg.consistency > 0:
+        groups = scene_copies(scenes)
+        names = sorted(groups)
+        drawn = [names[int(i)] for i in rng.integers(0, len(names), len(names))]
+        base = copy.deepcopy(model).eval()
 
-    def loss(step: int) -> torch.Tensor:
-        return crop_loss(m, *crop_batch(boot, rng, rc))
+        def loss(step: int) -> torch.Tensor:
+            return consistency_loss(m, base, paired_batch(groups, drawn, rng, cfg), cfg.consistency)
+    else:
+        boot = [scenes[int(i)] for i in rng.integers(0, len(scenes), len(scenes))]
+        rc = RefineConfig(lr=cfg.lr, batch=cfg.batch, crop_h=cfg.crop_h, crop_w=cfg.crop_w, seed=seed)
+
+        def loss(step: int) -> torch.Tensor:
+            return crop_loss(m, *crop_batch(boot, rng, rc))
 
     plan = f"member seed {seed} {cfg} {len(scenes)} scenes"
     run_fit(m.refine, opt, rng, loss, None, max_steps=cfg.steps, budget_s=float("inf"), select_every=cfg.steps,
@@ -141,6 +210,7 @@ def build(root: str | Path, work: str | Path, out: str | Path, base: str = "defa
     names = sorted({s.name.partition("@")[0] for s in scenes})
     meta = {"members": n_members, "seeds": list(range(1, n_members + 1)), "steps": cfg.steps, "lr": cfg.lr,
             "batch": cfg.batch, "crop": [cfg.crop_h, cfg.crop_w], "corruptions": list(corruptions),
+            "consistency": cfg.consistency,
             "scenes": names, "cached_scenes": len(scenes)}
     sha = write_ensemble(base, members, Path(out), meta)
     log(f"wrote {out} (sha256 {sha}) in {(time.time() - t0) / 60:.1f} min")
@@ -158,6 +228,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=MemberConfig.steps)
     ap.add_argument("--lr", type=float, default=MemberConfig.lr)
     ap.add_argument("--corrupt", default=",".join(CORRUPT), help="corrupted copies of the training scenes")
+    ap.add_argument("--consistency", type=float, default=MemberConfig.consistency,
+                    help="weight of the difference-consistency term between noisy copies and their scenes (0: none)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     a = ap.parse_args(argv)
@@ -167,7 +239,10 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: --root {a.root} is not a directory")
     if a.threads:
         torch.set_num_threads(a.threads)
-    res = build(a.root, a.work, a.out, a.base, a.members, MemberConfig(steps=a.steps, lr=a.lr),
+    if a.consistency < 0:
+        raise SystemExit(f"error: --consistency must be >= 0, got {a.consistency}")
+    res = build(a.root, a.work, a.out, a.base, a.members,
+                MemberConfig(steps=a.steps, lr=a.lr, consistency=a.consistency),
                 [c for c in a.corrupt.split(",") if c])
     print(res)
 
