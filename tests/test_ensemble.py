@@ -114,28 +114,48 @@ def test_a_member_equal_to_the_refinement_adds_no_variance(member_models: tuple)
     assert np.array_equal(out["ens_var"], np.zeros_like(out["disp"]))
 
 
-def test_fit_member_moves_the_refinement_and_writes_weights_that_load(tmp_path: Path,
-                                                                      member_models: tuple) -> None:
+def _cached(base: object, seed: int, noisy: bool) -> list:
+    """Two small synthetic pairs (render seeds ``seed``, ``seed + 1``) cached with their refinement inputs through
+    ``base``; with ``noisy`` each one's ``noise:3`` copy too (named ``pI@noise-3``)."""
+    from stereo_unc.classical.corrupt import parse_corruptions
     from stereo_unc.data.synthetic import SynthConfig, render_pair
     from stereo_unc.inference.predictor import Predictor
     from stereo_unc.training import adapt as A
-    from stereo_unc.training import ensemble as E
     from stereo_unc.training.cue_fit import cache_scene
     from stereo_unc.weights import LoadedWeights, load_weights
 
-    base, _ = member_models
     lw = load_weights("default")
     pr = Predictor(loaded=LoadedWeights(A.unblended(base), "t", lw.sha256, "t"))
     scenes = []
     for i in range(2):
-        s = render_pair(20 + i, SynthConfig(height=64, width=120, max_disp=20.0))
+        s = render_pair(seed + i, SynthConfig(height=64, width=120, max_disp=20.0))
         scenes.append(cache_scene(pr, s["left"], s["right"], s["disp"], 32, "kitti", f"p{i}", refine_inputs=True))
-    cfg = E.MemberConfig(steps=3, lr=1e-3, batch=1, crop_h=48, crop_w=96)
-    sd = E.fit_member(base, scenes, 1, cfg, tmp_path / "m.ckpt")
-    again = E.fit_member(base, scenes, 1, cfg, tmp_path / "m2.ckpt")
+        if noisy:
+            left, right = parse_corruptions("noise:3")[0].apply(s["left"], s["right"], f"p{i}")
+            scenes.append(cache_scene(pr, left, right, s["disp"], 32, "kitti", f"p{i}@noise-3", refine_inputs=True))
+    return scenes
+
+
+def _fit_twice(base: object, scenes: list, cfg: object, tmp_path: Path) -> dict:
+    """A member fitted twice from the same seed: it moved from the refinement, and the two fits are equal."""
+    from stereo_unc.training import ensemble as E
+
+    sd = E.fit_member(base, scenes, 1, cfg, tmp_path / "a.ckpt")
+    again = E.fit_member(base, scenes, 1, cfg, tmp_path / "b.ckpt")
     ref = base.refine.state_dict()
     assert any(not torch.equal(v, ref[n]) for n, v in sd.items())  # it moved
     assert all(torch.equal(v, again[n]) for n, v in sd.items())  # seeded
+    return sd
+
+
+def test_fit_member_moves_the_refinement_and_writes_weights_that_load(tmp_path: Path,
+                                                                      member_models: tuple) -> None:
+    from stereo_unc.training import ensemble as E
+    from stereo_unc.weights import load_weights
+
+    base, _ = member_models
+    sd = _fit_twice(base, _cached(base, 20, noisy=False), E.MemberConfig(steps=3, lr=1e-3, batch=1, crop_h=48,
+                                                                          crop_w=96), tmp_path)
     out = tmp_path / "ens.pt"
     E.write_ensemble("default", [sd, sd], out, {"members": 2})
     loaded = load_weights(str(out))
@@ -148,23 +168,10 @@ def test_consistency_pairs_crops_and_penalises_a_noise_dependent_deviation(tmp_p
     """With ``consistency`` the crops come in pairs (a scene and its noisy copy, at the same place); the term is 0
     for a member equal to the refinement, and positive for one whose deviation from it changes with the noise;
     the seeded fit moves the member and repeats."""
-    from stereo_unc.classical.corrupt import parse_corruptions
-    from stereo_unc.data.synthetic import SynthConfig, render_pair
-    from stereo_unc.inference.predictor import Predictor
-    from stereo_unc.training import adapt as A
     from stereo_unc.training import ensemble as E
-    from stereo_unc.training.cue_fit import cache_scene
-    from stereo_unc.weights import LoadedWeights, load_weights
 
     base, m = member_models
-    lw = load_weights("default")
-    pr = Predictor(loaded=LoadedWeights(A.unblended(base), "t", lw.sha256, "t"))
-    scenes = []
-    for i in range(2):
-        s = render_pair(30 + i, SynthConfig(height=64, width=120, max_disp=20.0))
-        left, right = parse_corruptions("noise:3")[0].apply(s["left"], s["right"], f"p{i}")
-        scenes.append(cache_scene(pr, s["left"], s["right"], s["disp"], 32, "kitti", f"p{i}", refine_inputs=True))
-        scenes.append(cache_scene(pr, left, right, s["disp"], 32, "kitti", f"p{i}@noise-3", refine_inputs=True))
+    scenes = _cached(base, 30, noisy=True)
     groups = E.scene_copies(scenes)
     assert sorted(groups) == ["p0", "p1"] and sorted(groups["p0"]) == ["clean", "noise:3"]
     cfg = E.MemberConfig(steps=3, lr=1e-3, batch=2, crop_h=48, crop_w=96, consistency=1.0)
@@ -183,10 +190,6 @@ def test_consistency_pairs_crops_and_penalises_a_noise_dependent_deviation(tmp_p
         more = float(E.consistency_loss(perturbed, base, batch, 1.0)) - float(
             0.5 * (crop_loss(perturbed, xc, dc, gt) + crop_loss(perturbed, xn, dn, gt)))
         assert more > 0
-    sd = E.fit_member(base, scenes, 1, cfg, tmp_path / "c.ckpt")
-    again = E.fit_member(base, scenes, 1, cfg, tmp_path / "c2.ckpt")
-    ref = base.refine.state_dict()
-    assert any(not torch.equal(v, ref[n]) for n, v in sd.items())
-    assert all(torch.equal(v, again[n]) for n, v in sd.items())
+    _fit_twice(base, scenes, cfg, tmp_path)
     with pytest.raises(ValueError, match="clean copy"):
         E.paired_batch(E.scene_copies(scenes[:1]), ["p0"], rng, cfg)
