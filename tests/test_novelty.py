@@ -195,3 +195,20 @@ def test_predict_writes_the_novelty_into_the_sidecar(tmp_path, cli) -> None:
     nov = json.loads((tmp_path / "out" / "mono_left.json").read_text())["novelty"]
     assert "colourfulness" in nov["outside"] and nov["statistics"]["colourfulness"] == 0.0
     assert 0.45 < nov["novelty"] <= NOVELTY_MAX and nov["distance"] > 3
+
+
+def test_eval_reports_each_pairs_novelty_and_how_many_lie_outside(tmp_path, cli) -> None:
+    """Random-texture pairs (colourful, high contrast: outside the default's range) through ``eval``: each image's
+    novelty and the aggregate count."""
+    import json
+
+    from tests.test_eval_cli import generic_args, make_generic
+
+    make_generic(tmp_path, n=2, h=64, w=112)
+    code, out, err = cli(["eval", *generic_args(tmp_path), "--json", "-"])
+    assert code == 0, err
+    res = json.loads(out)
+    novs = [r["novelty"] for r in res["per_image"]]
+    assert len(novs) == 2 and all(0 < n <= NOVELTY_MAX for n in novs)
+    assert res["aggregate"]["novelty"] == {"mean": pytest.approx(float(np.mean(novs))), "images_outside": 2,
+                                           "images": 2}

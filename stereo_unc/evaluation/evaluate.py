@@ -542,6 +542,8 @@ def evaluate(
         if predictor.has_uncertainty and pred.aleatoric is not None and pred.epistemic is not None:
             rec["mean_aleatoric"] = _finite_mean(pred.aleatoric)
             rec["mean_epistemic"] = _finite_mean(pred.epistemic)
+            if "novelty" in pred.meta:  # how far the pair lies outside the ensemble's training images
+                rec["novelty"] = pred.meta["novelty"]["novelty"]
             if s.gt is not None:
                 rec["uncertainty"] = uncertainty_for_image(
                     disp, s.gt, pred.aleatoric, pred.epistemic, pred.params, steps=steps, curves=curves
@@ -559,6 +561,10 @@ def evaluate(
         ma = [r["mean_aleatoric"] for r in per_image if r.get("mean_aleatoric") is not None]
         agg["mean_epistemic"] = float(np.mean(me)) if me else None
         agg["mean_aleatoric"] = float(np.mean(ma)) if ma else None
+        nov = [r["novelty"] for r in per_image if "novelty" in r]
+        if nov:
+            agg["novelty"] = {"mean": float(np.mean(nov)), "images_outside": int(sum(n > 0 for n in nov)),
+                              "images": len(nov)}
     return {
         "dataset": key,
         "root": str(data.root) if data.root is not None else None,
