@@ -11,8 +11,8 @@ a 4x area-downsampled copy so sensor noise hardly moves them (noise is aleatoric
 * ``luma_mean`` and ``luma_contrast``: the mean and the standard deviation of the luma (ITU-R 601 weights).
 
 Each statistic ``f`` is read as ``u = log(max(f, 1))``. A weights record may carry a ``[novelty]`` table (written by
-python -m stereo_unc.training.novelty_fit from the images the cue head and the ensemble were fitted on; ``stereo-unc
-adapt`` extends its range with the user's fit pairs):
+python -m stereo_unc.training.novelty_fit from the images the ensemble was fitted on; an adapted record that keeps
+the base's members keeps its table):
 
     [novelty]
     features = ["colourfulness", "luma_mean", "luma_contrast"]
@@ -97,15 +97,6 @@ class NoveltyReference:
         u = np.stack([log_statistics(s) for s in stats])
         return cls(tuple(float(v) for v in u.min(0)), tuple(float(v) for v in u.max(0)),
                    tuple(float(max(v, SPREAD_FLOOR)) for v in u.std(0)), len(stats))
-
-    def extended(self, stats: Sequence[dict[str, float]]) -> NoveltyReference:
-        """The range widened to hold these images too (the spread kept): what a model fitted on them has seen."""
-        if not stats:
-            return self
-        u = np.stack([log_statistics(s) for s in stats])
-        return NoveltyReference(tuple(float(v) for v in np.minimum(self.low, u.min(0))),
-                                tuple(float(v) for v in np.maximum(self.high, u.max(0))), self.spread,
-                                self.images + len(stats) if self.images else 0)
 
     @classmethod
     def from_table(cls, table: Any, where: str) -> NoveltyReference:

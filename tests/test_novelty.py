@@ -84,8 +84,6 @@ def test_reference_range_distance_and_novelty() -> None:
     assert values == sorted(values) and values[-1] <= NOVELTY_MAX
     with pytest.raises(ValueError):
         novelty_of(-1.0)
-    wide = ref.extended([far])  # what a model fitted on that image has seen
-    assert not wide.excess(far).any() and wide.spread == ref.spread and wide.images == 4
     with pytest.raises(ValueError, match="at least 2"):
         NoveltyReference.fit([inside])
 

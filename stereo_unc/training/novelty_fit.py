@@ -56,6 +56,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="comma-separated copies of each training scene (default: those the ensemble saw)")
     ap.add_argument("--json", default=None, help="also write the per-image statistics and the table here")
     a = ap.parse_args(argv)
+    if a.json and Path(a.json).exists():
+        raise SystemExit(f"error: {a.json} exists; remove it or name another file")
     cv2.setNumThreads(1)
     rec = get_record(a.weights)
     steps = pipeline_for("hybrid", rec.data.get("pipeline"), "auto", f"weights {rec.name}").photometric
